@@ -1,19 +1,21 @@
 """Compiled equations of motion: the single source of the slider-crank dynamics.
 
-Everything here is a pure function of (state, input, packed parameters) compiled by numba;
-every public entry point takes a leading batch axis, and scalar use is a batch of one.
-Derivation (MODEL.md §1-4, written out in docs/model.md): with e1 = (cos psi, -sin psi),
-e2 = (sin psi, cos psi) and psi' = p theta_dot, the rod velocity is
+Everything here is a pure function of (state, input, packed parameters) compiled by numba
+and laid out state-major: a batch of B states is an array (2N, B), so every inner loop runs
+over the batch with a branch-free scalar body that LLVM vectorizes (a single env is B = 1).
+
+Derivation (MODEL.md §1-4, docs/model.md): with e1 = (cos psi, -sin psi),
+e2 = (sin psi, cos psi) and psi_dot = p theta_dot, the rod velocity is
 
     R_dot = A_dot + w psi_dot e1 + (w_dot - x psi_dot) e2,
 
 so the rod's kinetic energy is a quadratic form in (theta_dot, q_dot) whose x-integrals
 reduce to a_i = int phi_i, b_i = int x phi_i and int phi_i phi_j = l/2 delta_ij. The slider is
-a point mass at x_B(theta, q); its contribution is m_s X X^T to M and m_s X (xi_dot^T H xi_dot)
-to h, X and H being the gradient and Hessian of x_B.
+a point mass at x_B(theta, q); it adds m_s X X^T to M and m_s X (xi_dot^T H xi_dot) to h,
+X and H being the gradient and Hessian of x_B.
 
-Packed parameters: ``ps`` (scalars, see ``PS_*``) and ``pm`` (one row per mode, ``PM_*``),
-built by :func:`slidercrank_env.physics.model.pack`.
+Packed parameters: ``ps`` (scalars, ``PS_*``) and ``pm`` (one row per mode, ``PM_*``), built
+by :func:`slidercrank_env.physics.model.pack`.
 """
 
 from __future__ import annotations
@@ -28,274 +30,351 @@ PM_SIZE = 7
 
 JIT = dict(cache=True, error_model="numpy", nogil=True)
 INLINE = dict(JIT, inline="always")
+BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
+
+# rows of the per-stage scratch array T
+(T_C, T_D, T_P, T_DP, T_S, T_CC, T_DD, T_DDD, T_A1, T_A1D, T_Q2, T_Q2D, T_U, T_XT, T_GAM,
+ T_DEN, T_NUM) = range(17)
+T_SIZE = 17
 
 
 @njit(**INLINE)
-def mass_and_bias(cth, sth, q, thd, qd, ps, pm, M, h):
-    """Fill M (N x N) and h (N) of M xi_dd + h = Q at one state (h includes stiffness and gravity)."""
+def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
+    """Fill M (N, N, B) and h (N, B) of M xi_dd + h = Q for the states Y (2N, B).
+
+    cos/sin(theta) come in as cth, sth (B,); h holds velocity terms, stiffness and gravity."""
     n = pm.shape[0]
+    N = n + 1
+    B = Y.shape[1]
     r = ps[PS_R]
     l = ps[PS_L]
     lam = ps[PS_LAM]
     rhoA = ps[PS_RHOA]
     m = ps[PS_MMODE]
-    S = lam * sth
-    C = np.sqrt(1.0 - S * S)
-    D = 1.0 / C
-    p = lam * cth * D
-    dp = -lam * (1.0 - lam * lam) * sth * D * D * D
-    s = sth * C + cth * S
-    c = cth * C - sth * S
-    A1 = 0.0
-    A1d = 0.0
-    Q2 = 0.0
-    Q2d = 0.0
-    u = 0.0
-    for i in range(n):
-        A1 += pm[i, PM_A] * q[i]
-        A1d += pm[i, PM_A] * qd[i]
-        Q2 += q[i] * q[i]
-        Q2d += q[i] * qd[i]
-        u += pm[i, PM_KAPPA] * q[i] * q[i]
+    ms = ps[PS_MS]
+    g = ps[PS_G]
     axial = ps[PS_AXIAL] != 0.0
-    if not axial:
-        u = 0.0
-
-    # rod
     l2 = l * l
     l3 = l2 * l
-    Mtt = ps[PS_IC] + rhoA * (r * r * l + p * p * l3 / 3.0 - r * c * p * l2
-                              + 0.5 * p * p * l * Q2 - 2.0 * p * r * s * A1)
-    dMtt = rhoA * (2.0 * p * dp * l3 / 3.0 - r * l2 * (c * dp - s * (1.0 + p) * p)
-                   + p * dp * l * Q2 - 2.0 * r * A1 * (dp * s + p * c * (1.0 + p)))
-    thd2 = thd * thd
-    ht = 0.5 * dMtt * thd2 + thd * rhoA * (p * p * l * Q2d - 2.0 * p * r * s * A1d)
+    lam2 = lam * lam
+    for b in range(B):
+        S = lam * sth[b]
+        C = np.sqrt(1.0 - S * S)
+        D = 1.0 / C
+        T[T_C, b] = C
+        T[T_D, b] = D
+        T[T_P, b] = lam * cth[b] * D
+        T[T_DP, b] = -lam * (1.0 - lam2) * sth[b] * D * D * D
+        T[T_S, b] = sth[b] * C + cth[b] * S
+        T[T_CC, b] = cth[b] * C - sth[b] * S
+        dD = lam2 * sth[b] * cth[b] * D * D * D
+        T[T_DD, b] = dD
+        T[T_DDD, b] = lam2 * (cth[b] * cth[b] - sth[b] * sth[b]) * D * D * D + 3.0 * lam2 * sth[b] * cth[b] * D * D * dD
+        T[T_A1, b] = 0.0
+        T[T_A1D, b] = 0.0
+        T[T_Q2, b] = 0.0
+        T[T_Q2D, b] = 0.0
+        T[T_U, b] = 0.0
     for i in range(n):
         a = pm[i, PM_A]
-        b = pm[i, PM_B]
-        M[0, i + 1] = rhoA * (r * c * a - p * b)
-        dMti = rhoA * (-r * s * (1.0 + p) * a - dp * b)
-        dMtt_dqi = rhoA * (p * p * l * q[i] - 2.0 * p * r * s * a)
-        h[i + 1] = (dMti - 0.5 * dMtt_dqi) * thd2 + m * pm[i, PM_OMEGA] ** 2 * q[i]
-        for j in range(n):
-            M[i + 1, j + 1] = m if i == j else 0.0
-
-    # slider at x_B = r cos(theta) + l C - u / C
-    dD = lam * lam * sth * cth * D * D * D
-    ddD = lam * lam * (cth * cth - sth * sth) * D * D * D + 3.0 * lam * lam * sth * cth * D * D * dD
-    Xt = -r * s * D - u * dD
-    Htt = -r * (c * (1.0 + p) * D + s * dD) - u * ddD
-    gam = Htt * thd2
-    ms = ps[PS_MS]
+        kap = pm[i, PM_KAPPA] if axial else 0.0
+        for b in range(B):
+            qi = Y[1 + i, b]
+            qdi = Y[N + 1 + i, b]
+            T[T_A1, b] += a * qi
+            T[T_A1D, b] += a * qdi
+            T[T_Q2, b] += qi * qi
+            T[T_Q2D, b] += qi * qdi
+            T[T_U, b] += kap * qi * qi
+    for b in range(B):
+        p = T[T_P, b]
+        dp = T[T_DP, b]
+        s = T[T_S, b]
+        c = T[T_CC, b]
+        D = T[T_D, b]
+        dD = T[T_DD, b]
+        u = T[T_U, b]
+        thd = Y[N, b]
+        thd2 = thd * thd
+        A1 = T[T_A1, b]
+        Q2 = T[T_Q2, b]
+        # rod
+        Mtt = ps[PS_IC] + rhoA * (r * r * l + p * p * l3 / 3.0 - r * c * p * l2
+                                  + 0.5 * p * p * l * Q2 - 2.0 * p * r * s * A1)
+        dMtt = rhoA * (2.0 * p * dp * l3 / 3.0 - r * l2 * (c * dp - s * (1.0 + p) * p)
+                       + p * dp * l * Q2 - 2.0 * r * A1 * (dp * s + p * c * (1.0 + p)))
+        ht = 0.5 * dMtt * thd2 + thd * rhoA * (p * p * l * T[T_Q2D, b] - 2.0 * p * r * s * T[T_A1D, b])
+        # slider at x_B = r cos(theta) + l C - u / C
+        Xt = -r * s * D - u * dD
+        T[T_XT, b] = Xt
+        T[T_GAM, b] = (-r * (c * (1.0 + p) * D + s * dD) - u * T[T_DDD, b]) * thd2
+        M[0, 0, b] = Mtt + ms * Xt * Xt
+        # gravity: U_g = g [m_c r_c sin(theta) + rho_A (r l sin(theta) / 2 + C A1)]
+        h[0, b] = ht + g * (ps[PS_MCRC] * cth[b] + rhoA * (0.5 * r * l * cth[b] - lam * sth[b] * p * A1))
     if axial:
         for i in range(n):
             k2 = 2.0 * pm[i, PM_KAPPA]
-            gam += -2.0 * thd * k2 * q[i] * dD * qd[i] - k2 * D * qd[i] * qd[i]
-    Mtt += ms * Xt * Xt
-    ht += ms * Xt * gam
+            for b in range(B):
+                qdi = Y[N + 1 + i, b]
+                T[T_GAM, b] -= 2.0 * Y[N, b] * k2 * Y[1 + i, b] * T[T_DD, b] * qdi + k2 * T[T_D, b] * qdi * qdi
+    for b in range(B):
+        h[0, b] += ms * T[T_XT, b] * T[T_GAM, b]
+    for i in range(n):
+        a = pm[i, PM_A]
+        bb = pm[i, PM_B]
+        stiff = m * pm[i, PM_OMEGA] * pm[i, PM_OMEGA]
+        for b in range(B):
+            p = T[T_P, b]
+            s = T[T_S, b]
+            thd = Y[N, b]
+            qi = Y[1 + i, b]
+            M0i = rhoA * (r * T[T_CC, b] * a - p * bb)
+            dMti = rhoA * (-r * s * (1.0 + p) * a - T[T_DP, b] * bb)
+            dMtt_dqi = rhoA * (p * p * l * qi - 2.0 * p * r * s * a)
+            M[0, i + 1, b] = M0i
+            M[i + 1, 0, b] = M0i
+            h[i + 1, b] = (dMti - 0.5 * dMtt_dqi) * thd * thd + stiff * qi + g * rhoA * T[T_C, b] * a
+        for j in range(n):
+            diag = m if i == j else 0.0
+            for b in range(B):
+                M[i + 1, j + 1, b] = diag
     if axial:
         for i in range(n):
-            Xi = -2.0 * pm[i, PM_KAPPA] * q[i] * D
-            M[0, i + 1] += ms * Xt * Xi
-            h[i + 1] += ms * Xi * gam
+            k2i = 2.0 * pm[i, PM_KAPPA]
+            for b in range(B):
+                Xi = -k2i * Y[1 + i, b] * T[T_D, b]
+                M[0, i + 1, b] += ms * T[T_XT, b] * Xi
+                M[i + 1, 0, b] = M[0, i + 1, b]
+                h[i + 1, b] += ms * Xi * T[T_GAM, b]
             for j in range(n):
-                M[i + 1, j + 1] += ms * Xi * (-2.0 * pm[j, PM_KAPPA] * q[j] * D)
-
-    # gravity: U_g = g [m_c r_c sin(theta) + rho_A (r l sin(theta) / 2 + C A1)]
-    g = ps[PS_G]
-    if g != 0.0:
-        dC = -lam * sth * p
-        ht += g * (ps[PS_MCRC] * cth + rhoA * (0.5 * r * l * cth + dC * A1))
-        for i in range(n):
-            h[i + 1] += g * rhoA * C * pm[i, PM_A]
-
-    M[0, 0] = Mtt
-    h[0] = ht
-    for i in range(n):
-        M[i + 1, 0] = M[0, i + 1]
+                k2j = 2.0 * pm[j, PM_KAPPA]
+                for b in range(B):
+                    M[i + 1, j + 1, b] += ms * k2i * k2j * Y[1 + i, b] * Y[1 + j, b] * T[T_D, b] * T[T_D, b]
 
 
 @njit(**INLINE)
-def generalized_forces(thd, qd, tau, volt, ps, pm, Q):
-    """Q = [tau - c_theta theta_dot, gain_i V - 2 zeta_i omega_i m q_dot_i]."""
-    m = ps[PS_MMODE]
-    Q[0] = tau - ps[PS_CTH] * thd
-    for i in range(pm.shape[0]):
-        Q[i + 1] = pm[i, PM_GAIN] * volt - 2.0 * pm[i, PM_ZETA] * pm[i, PM_OMEGA] * m * qd[i]
-
-
-@njit(**INLINE)
-def cholesky_solve(M, b, first, x):
-    """Solve M[first:, first:] x[first:] = b[first:] in place (M is overwritten)."""
-    N = M.shape[0]
-    for j in range(first, N):
-        d = M[j, j]
-        for k in range(first, j):
-            d -= M[j, k] * M[j, k]
-        d = np.sqrt(d)
-        M[j, j] = d
-        for i in range(j + 1, N):
-            v = M[i, j]
-            for k in range(first, j):
-                v -= M[i, k] * M[j, k]
-            M[i, j] = v / d
-    for i in range(first, N):
-        v = b[i]
-        for k in range(first, i):
-            v -= M[i, k] * x[k]
-        x[i] = v / M[i, i]
-    for i in range(N - 1, first - 1, -1):
-        v = x[i]
-        for k in range(i + 1, N):
-            v -= M[k, i] * x[k]
-        x[i] = v / M[i, i]
-
-
-@njit(**INLINE)
-def arrow_solve(M, f, prescribed, acc):
-    """Solve M acc = f for M = [[a, b^T], [b, m I]] (the model without axial load) in O(n)."""
-    N = M.shape[0]
-    m = M[1, 1]
-    if prescribed:
-        acc[0] = 0.0
-    else:
-        num = f[0]
-        den = M[0, 0]
-        for i in range(1, N):
-            num -= M[0, i] * f[i] / m
-            den -= M[0, i] * M[0, i] / m
-        acc[0] = num / den
-    for i in range(1, N):
-        acc[i] = (f[i] - M[0, i] * acc[0]) / m
-
-
-@njit(**INLINE)
-def accelerations_one(cth, sth, q, thd, qd, tau, volt, prescribed, ps, pm, M, h, Q, acc):
-    """xi_dd at one state. With ``prescribed`` the crank speed is imposed (theta_dd = 0),
-    only the q rows are solved, and acc[0] returns the torque that imposes the speed."""
-    mass_and_bias(cth, sth, q, thd, qd, ps, pm, M, h)
-    generalized_forces(thd, qd, tau, volt, ps, pm, Q)
-    N = M.shape[0]
-    for i in range(N):
-        Q[i] -= h[i]
-    if ps[PS_AXIAL] == 0.0:
-        arrow_solve(M, Q, prescribed, acc)
-    else:
-        cholesky_solve(M, Q, 1 if prescribed else 0, acc)  # touches rows/columns >= first only
-    if prescribed:
-        torque = h[0] + ps[PS_CTH] * thd
-        for i in range(1, N):
-            torque += M[0, i] * acc[i]
-        acc[0] = torque
-
-
-@njit(**INLINE)
-def _stage(Y, cs, n, tau, volt, prescribed, ps, pm, M, h, Q, acc, dY, dcs):
-    """Time derivative of the augmented state (theta, q, theta_dot, q_dot, cos, sin)."""
+def net_forces(Y, tau, volt, ps, pm, h, F):
+    """F = Q - h, with Q = [tau - c_theta theta_dot, gain_i V - 2 zeta_i omega_i m q_dot_i]."""
+    n = pm.shape[0]
     N = n + 1
-    thd = Y[N]
-    accelerations_one(cs[0], cs[1], Y[1:N], thd, Y[N + 1:], tau, volt, prescribed, ps, pm, M, h, Q, acc)
-    for i in range(N):
-        dY[i] = Y[N + i]
-    dY[N] = 0.0 if prescribed else acc[0]
+    m = ps[PS_MMODE]
+    cth = ps[PS_CTH]
+    for b in range(Y.shape[1]):
+        F[0, b] = tau[b] - cth * Y[N, b] - h[0, b]
+    for i in range(n):
+        gain = pm[i, PM_GAIN]
+        damp = 2.0 * pm[i, PM_ZETA] * pm[i, PM_OMEGA] * m
+        for b in range(Y.shape[1]):
+            F[i + 1, b] = gain * volt[b] - damp * Y[N + 1 + i, b] - h[i + 1, b]
+
+
+@njit(**INLINE)
+def arrow_solve(M, F, prescribed, T, acc):
+    """Solve M acc = F for M = [[a, b^T], [b, m I]] (no axial load) by the Schur complement."""
+    N = M.shape[0]
+    B = M.shape[2]
+    if prescribed:
+        for b in range(B):
+            acc[0, b] = 0.0
+    else:
+        for b in range(B):
+            T[T_NUM, b] = F[0, b]
+            T[T_DEN, b] = M[0, 0, b]
+        for i in range(1, N):
+            for b in range(B):
+                w = M[0, i, b] / M[i, i, b]
+                T[T_NUM, b] -= w * F[i, b]
+                T[T_DEN, b] -= w * M[0, i, b]
+        for b in range(B):
+            acc[0, b] = T[T_NUM, b] / T[T_DEN, b]
     for i in range(1, N):
-        dY[N + i] = acc[i]
-    dcs[0] = -cs[1] * thd
-    dcs[1] = cs[0] * thd
+        for b in range(B):
+            acc[i, b] = (F[i, b] - M[0, i, b] * acc[0, b]) / M[i, i, b]
+
+
+@njit(**INLINE)
+def cholesky_solve(M, F, first, acc):
+    """Solve M[first:, first:] acc[first:] = F[first:] per column (M's lower part is overwritten;
+    rows/columns below ``first`` are left untouched)."""
+    N = M.shape[0]
+    B = M.shape[2]
+    for j in range(first, N):
+        for k in range(first, j):
+            for b in range(B):
+                M[j, j, b] -= M[j, k, b] * M[j, k, b]
+        for b in range(B):
+            M[j, j, b] = np.sqrt(M[j, j, b])
+        for i in range(j + 1, N):
+            for k in range(first, j):
+                for b in range(B):
+                    M[i, j, b] -= M[i, k, b] * M[j, k, b]
+            for b in range(B):
+                M[i, j, b] /= M[j, j, b]
+    for i in range(first, N):
+        for b in range(B):
+            acc[i, b] = F[i, b]
+        for k in range(first, i):
+            for b in range(B):
+                acc[i, b] -= M[i, k, b] * acc[k, b]
+        for b in range(B):
+            acc[i, b] /= M[i, i, b]
+    for i in range(N - 1, first - 1, -1):
+        for k in range(i + 1, N):
+            for b in range(B):
+                acc[i, b] -= M[k, i, b] * acc[k, b]
+        for b in range(B):
+            acc[i, b] /= M[i, i, b]
+
+
+@njit(**INLINE)
+def accelerations(cth, sth, Y, tau, volt, prescribed, ps, pm, T, M, h, F, acc):
+    """xi_dd (N, B). With ``prescribed`` the crank speed is imposed (theta_dd = 0), only the
+    q rows are solved and acc[0] returns the motor torque that imposes the speed."""
+    mass_and_bias(cth, sth, Y, ps, pm, T, M, h)
+    net_forces(Y, tau, volt, ps, pm, h, F)
+    N = M.shape[0]
+    B = Y.shape[1]
+    if ps[PS_AXIAL] == 0.0:
+        arrow_solve(M, F, prescribed, T, acc)
+    else:
+        cholesky_solve(M, F, 1 if prescribed else 0, acc)
+    if prescribed:
+        for b in range(B):
+            acc[0, b] = h[0, b] + ps[PS_CTH] * Y[N, b]
+        for i in range(1, N):
+            for b in range(B):
+                acc[0, b] += M[0, i, b] * acc[i, b]
+
+
+@njit(**INLINE)
+def derivative(Y, cs, tau, volt, prescribed, ps, pm, T, M, h, F, acc, dY, dcs):
+    """Time derivative of the state Y (2N, B) and of the carried cos/sin(theta) cs (2, B)."""
+    N = M.shape[0]
+    B = Y.shape[1]
+    accelerations(cs[0], cs[1], Y, tau, volt, prescribed, ps, pm, T, M, h, F, acc)
+    for i in range(N):
+        for b in range(B):
+            dY[i, b] = Y[N + i, b]
+    for b in range(B):
+        dY[N, b] = 0.0 if prescribed else acc[0, b]
+        dcs[0, b] = -cs[1, b] * Y[N, b]
+        dcs[1, b] = cs[0, b] * Y[N, b]
+    for i in range(1, N):
+        for b in range(B):
+            dY[N + i, b] = acc[i, b]
 
 
 @njit(**JIT)
 def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
-    """Advance every column of Y (2N, B) = [theta, q, theta_dot, q_dot] by ``dt``
-    with ``n_sub`` classic RK4 sub-steps, inputs held (zero-order hold) over ``dt``.
+    """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
+    ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
 
-    cos/sin(theta) ride along as extra states within the control period (no trig in the
-    stages) and are re-anchored to theta at its start. ``torque_out`` receives the motor
-    torque: ``tau`` itself, or in prescribed mode the mean torque that imposed the speed."""
-    W, B = Y.shape
+    cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
+    theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
+    ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed."""
+    W, Btot = Y.shape
     N = W // 2
-    n = N - 1
-    h_sub = dt / n_sub
-    M = np.empty((N, N))
-    hb = np.empty(N)
-    Q = np.empty(N)
-    acc = np.empty(N)
-    k = np.empty((4, W))
-    kc = np.empty((4, 2))
-    Yt = np.empty(W)
-    ct = np.empty(2)
-    cs = np.empty(2)
-    weights = np.array([1.0, 2.0, 2.0, 1.0])
-    for b in range(B):
-        y = Y[:, b]
-        cs[0] = np.cos(y[0])
-        cs[1] = np.sin(y[0])
-        tq = 0.0
+    hs = dt / n_sub
+    nb_max = min(BLOCK, Btot)
+    y = np.empty((W, nb_max))
+    cs = np.empty((2, nb_max))
+    yt = np.empty((W, nb_max))
+    ct = np.empty((2, nb_max))
+    k = np.empty((4, W, nb_max))
+    kc = np.empty((4, 2, nb_max))
+    T = np.empty((T_SIZE, nb_max))
+    M = np.empty((N, N, nb_max))
+    h = np.empty((N, nb_max))
+    F = np.empty((N, nb_max))
+    acc = np.empty((N, nb_max))
+    tq = np.empty(nb_max)
+    for b0 in range(0, Btot, nb_max):
+        nb = min(nb_max, Btot - b0)
+        yv, csv, ytv, ctv, Tv, Mv, hv, Fv, accv = (y[:, :nb], cs[:, :nb], yt[:, :nb], ct[:, :nb],
+                                                   T[:, :nb], M[:, :, :nb], h[:, :nb], F[:, :nb], acc[:, :nb])
+        tauv = tau[b0:b0 + nb]
+        voltv = volt[b0:b0 + nb]
+        for j in range(W):
+            for b in range(nb):
+                yv[j, b] = Y[j, b0 + b]
+        for b in range(nb):
+            csv[0, b] = np.cos(yv[0, b])
+            csv[1, b] = np.sin(yv[0, b])
+            tq[b] = 0.0
         for _ in range(n_sub):
             for st in range(4):
                 if st == 0:
-                    for j in range(W):
-                        Yt[j] = y[j]
-                    ct[0] = cs[0]
-                    ct[1] = cs[1]
+                    ytv[:, :] = yv
+                    ctv[:, :] = csv
                 else:
-                    f = h_sub if st == 3 else 0.5 * h_sub
+                    f = hs if st == 3 else 0.5 * hs
                     for j in range(W):
-                        Yt[j] = y[j] + f * k[st - 1, j]
-                    ct[0] = cs[0] + f * kc[st - 1, 0]
-                    ct[1] = cs[1] + f * kc[st - 1, 1]
-                _stage(Yt, ct, n, tau[b], volt[b], prescribed, ps, pm, M, hb, Q, acc, k[st], kc[st])
+                        for b in range(nb):
+                            ytv[j, b] = yv[j, b] + f * k[st - 1, j, b]
+                    for j in range(2):
+                        for b in range(nb):
+                            ctv[j, b] = csv[j, b] + f * kc[st - 1, j, b]
+                derivative(ytv, ctv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv,
+                           k[st, :, :nb], kc[st, :, :nb])
                 if prescribed:
-                    tq += weights[st] * acc[0]
+                    wgt = 1.0 if (st == 0 or st == 3) else 2.0
+                    for b in range(nb):
+                        tq[b] += wgt * accv[0, b]
             for j in range(W):
-                y[j] += h_sub / 6.0 * (k[0, j] + 2.0 * k[1, j] + 2.0 * k[2, j] + k[3, j])
-            cs[0] += h_sub / 6.0 * (kc[0, 0] + 2.0 * kc[1, 0] + 2.0 * kc[2, 0] + kc[3, 0])
-            cs[1] += h_sub / 6.0 * (kc[0, 1] + 2.0 * kc[1, 1] + 2.0 * kc[2, 1] + kc[3, 1])
-        torque_out[b] = tq / (6.0 * n_sub) if prescribed else tau[b]
+                for b in range(nb):
+                    yv[j, b] += hs / 6.0 * (k[0, j, b] + 2.0 * k[1, j, b] + 2.0 * k[2, j, b] + k[3, j, b])
+            for j in range(2):
+                for b in range(nb):
+                    csv[j, b] += hs / 6.0 * (kc[0, j, b] + 2.0 * kc[1, j, b] + 2.0 * kc[2, j, b] + kc[3, j, b])
+        for j in range(W):
+            for b in range(nb):
+                Y[j, b0 + b] = yv[j, b]
+        for b in range(nb):
+            torque_out[b0 + b] = tq[b] / (6.0 * n_sub) if prescribed else tau[b0 + b]
 
 
 @njit(**JIT)
-def batch_terms(xi, xi_dot, ps, pm, M_out, h_out):
-    """M and h for a batch of configurations xi (B, N) and velocities (B, N)."""
-    N = xi.shape[1]
-    for b in range(xi.shape[0]):
-        mass_and_bias(np.cos(xi[b, 0]), np.sin(xi[b, 0]), xi[b, 1:], xi_dot[b, 0], xi_dot[b, 1:],
-                      ps, pm, M_out[b], h_out[b])
+def batch_terms(Y, ps, pm, M, h):
+    """M (N, N, B) and h (N, B) at the states Y (2N, B)."""
+    T = np.empty((T_SIZE, Y.shape[1]))
+    mass_and_bias(np.cos(Y[0]), np.sin(Y[0]), Y, ps, pm, T, M, h)
 
 
 @njit(**JIT)
-def batch_accelerations(xi, xi_dot, tau, volt, prescribed, ps, pm, out):
-    N = xi.shape[1]
-    M = np.empty((N, N))
-    h = np.empty(N)
-    Q = np.empty(N)
-    for b in range(xi.shape[0]):
-        accelerations_one(np.cos(xi[b, 0]), np.sin(xi[b, 0]), xi[b, 1:], xi_dot[b, 0], xi_dot[b, 1:],
-                          tau[b], volt[b], prescribed, ps, pm, M, h, Q, out[b])
+def batch_accelerations(Y, tau, volt, prescribed, ps, pm, acc):
+    """xi_dd (N, B) at the states Y (2N, B) (see :func:`accelerations`)."""
+    N = Y.shape[0] // 2
+    B = Y.shape[1]
+    T = np.empty((T_SIZE, B))
+    M = np.empty((N, N, B))
+    h = np.empty((N, B))
+    F = np.empty((N, B))
+    accelerations(np.cos(Y[0]), np.sin(Y[0]), Y, tau, volt, prescribed, ps, pm, T, M, h, F, acc)
 
 
 @njit(**JIT)
-def batch_energy(xi, xi_dot, ps, pm, out):
-    """Total mechanical energy T + U_strain + U_gravity for a batch."""
-    N = xi.shape[1]
-    M = np.empty((N, N))
-    h = np.empty(N)
-    zero = np.zeros(N - 1)
-    for b in range(xi.shape[0]):
-        cth = np.cos(xi[b, 0])
-        sth = np.sin(xi[b, 0])
-        q = xi[b, 1:]
-        mass_and_bias(cth, sth, q, 0.0, zero, ps, pm, M, h)
-        kin = 0.0
-        for i in range(N):
-            for j in range(N):
-                kin += 0.5 * xi_dot[b, i] * M[i, j] * xi_dot[b, j]
-        pot = 0.0
-        A1 = 0.0
-        for i in range(N - 1):
-            pot += 0.5 * ps[PS_MMODE] * pm[i, PM_OMEGA] ** 2 * q[i] * q[i]
-            A1 += pm[i, PM_A] * q[i]
-        lam = ps[PS_LAM]
-        C = np.sqrt(1.0 - lam * lam * sth * sth)
-        pot += ps[PS_G] * (ps[PS_MCRC] * sth + ps[PS_RHOA] * (0.5 * ps[PS_R] * ps[PS_L] * sth + C * A1))
-        out[b] = kin + pot
+def batch_energy(Y, ps, pm, out):
+    """Total mechanical energy T + U_strain + U_gravity (B,) at the states Y (2N, B)."""
+    N = Y.shape[0] // 2
+    B = Y.shape[1]
+    Z = Y.copy()
+    Z[N:] = 0.0  # M does not depend on velocities; h is not needed
+    M = np.empty((N, N, B))
+    h = np.empty((N, B))
+    cth = np.cos(Y[0])
+    sth = np.sin(Y[0])
+    T = np.empty((T_SIZE, B))
+    mass_and_bias(cth, sth, Z, ps, pm, T, M, h)
+    lam = ps[PS_LAM]
+    for b in range(B):
+        out[b] = ps[PS_G] * (ps[PS_MCRC] * sth[b] + ps[PS_RHOA] * 0.5 * ps[PS_R] * ps[PS_L] * sth[b])
+    for i in range(N):
+        for j in range(N):
+            for b in range(B):
+                out[b] += 0.5 * Y[N + i, b] * M[i, j, b] * Y[N + j, b]
+    for i in range(N - 1):
+        stiff = 0.5 * ps[PS_MMODE] * pm[i, PM_OMEGA] ** 2
+        grav = ps[PS_G] * ps[PS_RHOA] * pm[i, PM_A]
+        for b in range(B):
+            q = Y[1 + i, b]
+            out[b] += stiff * q * q + grav * np.sqrt(1.0 - lam * lam * sth[b] * sth[b]) * q

@@ -88,11 +88,18 @@ class SliderCrankModel:
             raise ValueError(f"xi and xi_dot batch sizes differ: {x.shape} vs {v.shape}")
         return x, v, np.ndim(xi) == 1
 
-    def _terms(self, xi, xi_dot):
+    def _state_major(self, xi, xi_dot):
+        """(2N, B) state array the kernels read, and whether the caller gave one state."""
         x, v, single = self._args(xi, xi_dot)
-        M = np.empty((x.shape[0], self.n_dof, self.n_dof))
-        h = np.empty_like(x)
-        K.batch_terms(x, v, *self.packed, M, h)
+        return np.ascontiguousarray(np.concatenate([x, v], axis=1).T), single
+
+    def _terms(self, xi, xi_dot):
+        Y, single = self._state_major(xi, xi_dot)
+        N, B = self.n_dof, Y.shape[1]
+        M = np.empty((N, N, B))
+        h = np.empty((N, B))
+        K.batch_terms(Y, *self.packed, M, h)
+        M, h = np.moveaxis(M, -1, 0), h.T
         return (M[0], h[0]) if single else (M, h)
 
     def mass_matrix(self, xi) -> np.ndarray:
@@ -124,17 +131,18 @@ class SliderCrankModel:
         return out[..., 1:], out[..., 0]
 
     def _solve(self, xi, xi_dot, torque, voltage, prescribed):
-        x, v, single = self._args(xi, xi_dot)
-        out = np.empty_like(x)
-        K.batch_accelerations(x, v, _inputs(torque, x.shape[0], "torque"),
-                              _inputs(voltage, x.shape[0], "voltage"), prescribed, *self.packed, out)
-        return out[0] if single else out
+        Y, single = self._state_major(xi, xi_dot)
+        B = Y.shape[1]
+        acc = np.empty((self.n_dof, B))
+        K.batch_accelerations(Y, _inputs(torque, B, "torque"), _inputs(voltage, B, "voltage"),
+                              prescribed, *self.packed, acc)
+        return acc[:, 0] if single else np.ascontiguousarray(acc.T)
 
     def energy(self, xi, xi_dot) -> np.ndarray:
         """Total mechanical energy T + U_strain + U_gravity [J]."""
-        x, v, single = self._args(xi, xi_dot)
-        out = np.empty(x.shape[0])
-        K.batch_energy(x, v, *self.packed, out)
+        Y, single = self._state_major(xi, xi_dot)
+        out = np.empty(Y.shape[1])
+        K.batch_energy(Y, *self.packed, out)
         return out[0] if single else out
 
     def dissipated_power(self, xi_dot) -> np.ndarray:
