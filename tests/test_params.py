@@ -55,19 +55,11 @@ def test_non_number_rejected(name, value):
     _raises_naming(name, **{name: value})
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError,
-                   reason="BUG params.py SliderCrankParams._preset: float(values.get('r'/'rho_A')) "
-                          "runs before validation, so paper(r=None) / paper(rho_A=None) raise "
-                          "TypeError from float() instead of ValueError naming the field")
 @pytest.mark.parametrize("name", ["r", "rho_A"])
 def test_none_for_preset_derived_fields_rejected(name):
     _raises_naming(name, **{name: None})
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="BUG params.py SliderCrankParams._preset: paper(rho_A='abc') raises "
-                          "float()'s ValueError \"could not convert string to float: 'abc'\", "
-                          "which does not name rho_A")
 def test_string_rho_a_names_field():
     _raises_naming("rho_A", rho_A="abc")
 

@@ -52,10 +52,11 @@ def _batch(x: np.ndarray, width: int, name: str) -> np.ndarray:
 
 
 def _inputs(u, batch: int, name: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(u, dtype=np.float64), (batch,)) if np.ndim(u) <= 1 else None
-    if arr is None:
-        raise ValueError(f"{name} must be a scalar or shape (B,)")
-    return np.ascontiguousarray(arr)
+    """A writable (batch,) float64 copy (read-only arrays would make numba compile twice)."""
+    arr = np.asarray(u, dtype=np.float64)
+    if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] not in (1, batch)):
+        raise ValueError(f"{name} must be a scalar or shape ({batch},), got shape {arr.shape}")
+    return np.array(np.broadcast_to(arr, (batch,)), dtype=np.float64)
 
 
 class SliderCrankModel:

@@ -71,8 +71,10 @@ class SliderCrankParams:
     def steel_strip(cls, n_modes: int = 1, **overrides: Any) -> "SliderCrankParams":
         """A physical 20 x 0.843 mm spring-steel strip rod (EI = 0.2 N m^2, 40 g).
 
-        Under ``axial_load=True`` this rod buckles from the slider's inertia above
-        Omega ~ 0.14: the preset exists to show that limit."""
+        Under ``axial_load=True`` the slider's inertia load amplifies the vibration from
+        Omega ~ 0.14 (peak inertia force = Euler load) and the rod buckles dynamically above
+        Omega ~ 0.18 (Floquet multiplier > 1; docs/model.md). Holding Omega = 0.4 needs ~10 N m,
+        above the default 1 N m motor limit."""
         t_b = 0.843e-3
         base = {"t_b": t_b, "rho_A": STEEL_DENSITY * 20e-3 * t_b}
         return cls._preset(base, n_modes, overrides)
@@ -81,10 +83,8 @@ class SliderCrankParams:
     def _preset(cls, base: dict, n_modes: int, overrides: Mapping[str, Any]) -> "SliderCrankParams":
         _reject_unknown(overrides)
         values = {**base, "n_modes": n_modes, **overrides}
-        r = float(values.get("r", cls.r))
-        rho_A = float(values.get("rho_A", cls.rho_A))
-        if not (math.isfinite(r) and r > 0):
-            raise ValueError(f"r must be a positive finite length in m, got {r!r}")
+        r = _real(values.get("r", cls.r), "r")
+        rho_A = _real(values.get("rho_A", cls.rho_A), "rho_A")
         values.setdefault("m_c", rho_A * r)
         values.setdefault("r_c", r / 2)
         return cls(**values)
@@ -195,6 +195,14 @@ _POSITIVE = ("r", "l", "m_s", "EI", "rho_A", "m_c", "r_c", "E_a", "t_a", "w_a",
 _NON_NEGATIVE = ("I_rotor", "zeta", "c_theta", "free_strain_per_volt")
 
 
+def _real(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
 def _reject_unknown(keys) -> None:
     unknown = sorted(set(keys) - _FIELD_NAMES)
     if unknown:
@@ -203,11 +211,7 @@ def _reject_unknown(keys) -> None:
 
 def _validate(p: SliderCrankParams) -> None:
     for name in _POSITIVE + _NON_NEGATIVE + ("g", "x1", "x2"):
-        value = getattr(p, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-            raise ValueError(f"{name} must be a real number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value!r}")
+        _real(getattr(p, name), name)
     for name in _POSITIVE:
         if getattr(p, name) <= 0:
             unit = SliderCrankParams.__dataclass_fields__[name].metadata["unit"]

@@ -1,0 +1,76 @@
+"""Packaging: the top-level packages resolve to this repository, imports stay light, and
+the console script is installed."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _modules_after_import(statement: str) -> set[str]:
+    """Top-level module names loaded by ``statement`` in a fresh interpreter."""
+    code = f"import sys, json\n{statement}\nprint(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}})))"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=str(REPO), env=dict(os.environ, MPLBACKEND="Agg"))
+    assert run.returncode == 0, run.stderr
+    return set(json.loads(run.stdout.strip().splitlines()[-1]))
+
+
+@pytest.mark.parametrize("name", ["slidercrank_env", "slidercrank_env.physics", "agents", "baselines"])
+def test_packages_resolve_to_this_repo(name):
+    module = importlib.import_module(name)
+    path = Path(module.__file__).resolve()
+    assert REPO in path.parents, f"{name} imported from {path}, not from {REPO}"
+
+
+def test_import_slidercrank_env_is_light():
+    loaded = _modules_after_import("import slidercrank_env")
+    heavy = {"torch", "stable_baselines3", "matplotlib", "agents", "baselines", "tensorboard", "pandas"}
+    assert not loaded & heavy, f"import slidercrank_env loaded {sorted(loaded & heavy)}"
+
+
+def test_import_physics_has_no_gym_or_torch():
+    loaded = _modules_after_import("import slidercrank_env.physics")
+    forbidden = {"gymnasium", "gym", "torch", "stable_baselines3", "matplotlib", "agents", "baselines"}
+    assert not loaded & forbidden, f"import slidercrank_env.physics loaded {sorted(loaded & forbidden)}"
+    assert "numba" in loaded                                      # the kernels are compiled
+
+
+def test_console_script_declared():
+    scripts = [ep for ep in metadata.entry_points(group="console_scripts") if ep.name == "slidercrank"]
+    assert len(scripts) == 1
+    assert scripts[0].value == "slidercrank_env.cli:main"
+
+
+def _console_script() -> str:
+    candidate = Path(sys.executable).parent / "slidercrank"
+    found = str(candidate) if candidate.exists() else shutil.which("slidercrank")
+    assert found, "the 'slidercrank' console script is not installed next to the interpreter or on PATH"
+    return found
+
+
+def test_console_script_help_exits_zero():
+    run = subprocess.run([_console_script(), "--help"], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, MPLBACKEND="Agg"))
+    assert run.returncode == 0, run.stderr
+    assert "usage: slidercrank" in run.stdout
+    for command in ("demo", "bench", "evaluate", "compare", "train", "reproduce"):
+        assert command in run.stdout
+
+
+def test_cli_help_does_not_load_torch():
+    """``slidercrank --help`` lists the sub-commands without importing any of them."""
+    loaded = _modules_after_import(
+        "from slidercrank_env import cli\n"
+        "try:\n    cli.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0, e.code")
+    assert not loaded & {"torch", "stable_baselines3", "agents", "baselines"}
