@@ -17,11 +17,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _modules_after_import(statement: str) -> set[str]:
+def _modules_after_import(statement: str, **env: str) -> set[str]:
     """Top-level module names loaded by ``statement`` in a fresh interpreter."""
     code = f"import sys, json\n{statement}\nprint(json.dumps(sorted({{m.split('.')[0] for m in sys.modules}})))"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         cwd=str(REPO), env=dict(os.environ, MPLBACKEND="Agg"))
+                         cwd=str(REPO), env=dict(os.environ, MPLBACKEND="Agg", **env))
     assert run.returncode == 0, run.stderr
     return set(json.loads(run.stdout.strip().splitlines()[-1]))
 
@@ -39,11 +39,29 @@ def test_import_slidercrank_env_is_light():
     assert not loaded & heavy, f"import slidercrank_env loaded {sorted(loaded & heavy)}"
 
 
-def test_import_physics_has_no_gym_or_torch():
-    loaded = _modules_after_import("import slidercrank_env.physics")
-    forbidden = {"gymnasium", "gym", "torch", "stable_baselines3", "matplotlib", "agents", "baselines"}
-    assert not loaded & forbidden, f"import slidercrank_env.physics loaded {sorted(loaded & forbidden)}"
-    assert "numba" in loaded                                      # the kernels are compiled
+def test_import_physics_has_no_gym_or_torch(tmp_path):
+    """The physics layer works with gymnasium, torch and the upper layers made unimportable.
+
+    ``slidercrank_env/__init__`` registers the Gymnasium ids, so the physics folder is loaded
+    here as a stand-alone package: its own imports are all that run."""
+    blocked = ["gymnasium", "gym", "torch", "stable_baselines3", "matplotlib", "agents", "baselines"]
+    statement = (
+        "import importlib.util\n"
+        f"for name in {blocked!r}: sys.modules[name] = None\n"
+        "spec = importlib.util.spec_from_file_location('physics_alone', "
+        f"{str(REPO / 'slidercrank_env' / 'physics' / '__init__.py')!r}, "
+        f"submodule_search_locations=[{str(REPO / 'slidercrank_env' / 'physics')!r}])\n"
+        "mod = importlib.util.module_from_spec(spec); sys.modules['physics_alone'] = mod\n"
+        "spec.loader.exec_module(mod)\n"
+        "m = mod.SliderCrankModel(mod.SliderCrankParams.paper())\n"
+        "assert m.energy([0.1, 0.0], [1.0, 0.0]) > 0\n"
+        "[sys.modules.pop(name) for name in " + repr(blocked) + "]"
+    )
+    # a private numba cache: the shared one would unpickle kernels under the package's name
+    loaded = _modules_after_import(statement, NUMBA_CACHE_DIR=str(tmp_path))
+    assert "physics_alone" in loaded and "numba" in loaded      # it really loaded and compiled
+    assert "slidercrank_env" not in loaded
+    assert not loaded & set(blocked), f"physics pulled in {sorted(loaded & set(blocked))}"
 
 
 def test_console_script_declared():

@@ -1,0 +1,149 @@
+"""``slidercrank compare``: several policies on the same seeds, one table, a few figures.
+
+Policies are specs as for ``slidercrank evaluate`` (baseline names or trained agents,
+``PATH.zip`` or an agent folder). Default: every baseline applicable to each env, plus
+every agent shipped under ``agents/trained/*/`` (each evaluated only on the env id and
+actuator setting recorded in its ``meta.json``). Each env is run with the real actuator
+limits, the paper's ideal actuators, or both (``--actuators``).
+
+Writes under ``--out``: ``comparison.md`` (command + markdown table), ``comparison.csv``
+(means and CI half-widths), ``episodes.csv``, ``comparison.json``, ``comparison_bars.png``
+(bar chart with 95 % CI whiskers) and, per env and actuator setting,
+``time_histories_<env>_<actuators>.png`` and ``phase_plane_<env>_<actuators>.png``
+(first seed).
+
+    slidercrank compare --episodes 10 --out results/compare
+    slidercrank compare --policies fl smc-eq agents/trained/ppo-cs/model.zip --envs SliderCrankConstantSpeed-v0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from .evaluate import ENV_IDS, _json_arg, add_protocol_args, is_agent_spec, load_policy, short_id
+from .policy import shipped_agents
+
+
+def _agent_meta(spec: str) -> dict:
+    folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
+    meta_path = folder / "meta.json"
+    if not meta_path.is_file():
+        raise ValueError(f"policies: no meta.json beside {spec} (needs env_id, algo, env_kwargs)")
+    meta = json.loads(meta_path.read_text())
+    if "env_id" not in meta:
+        raise ValueError(f"policies: {meta_path} has no env_id")
+    return meta
+
+
+def plan(policies: list[str] | None, envs: list[str], actuators: list[str], common_kwargs: dict) -> list[tuple]:
+    """The (spec, env_id, env_kwargs) jobs, grouped by env then actuator setting."""
+    import baselines
+
+    specs = policies if policies is not None else (list(baselines.BASELINES) +
+                                                   [str(p) for p in shipped_agents()])
+    unknown = [s for s in specs if not is_agent_spec(s) and s not in baselines.BASELINES]
+    if unknown:
+        raise ValueError(f"policies: unknown {unknown}; baselines are {sorted(baselines.BASELINES)} "
+                         f"(or give PATH.zip)")
+    jobs, used = [], set()
+    for env_id in envs:
+        for act in actuators:
+            kwargs = {**common_kwargs, "ideal_actuators": act == "ideal"}
+            names = baselines.applicable(env_id, kwargs)
+            for spec in specs:
+                if is_agent_spec(spec):
+                    meta = _agent_meta(spec)
+                    agent_ideal = bool(meta.get("env_kwargs", {}).get("ideal_actuators", False))
+                    if short_id(meta["env_id"]) == short_id(env_id) and agent_ideal == (act == "ideal"):
+                        jobs.append((spec, meta["env_id"], None))
+                        used.add(spec)
+                elif spec in names:
+                    jobs.append((spec, env_id, kwargs))
+                    used.add(spec)
+    if policies is not None and set(specs) - used:
+        raise ValueError(f"policies: {sorted(set(specs) - used)} apply to none of envs={envs} "
+                         f"with actuators={actuators}")
+    return jobs
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
+                        help="baseline names and/or PATH.zip (default: every applicable baseline + shipped agents)")
+    parser.add_argument("--envs", nargs="+", default=list(ENV_IDS), metavar="ID",
+                        help=f"env ids (default: {' '.join(ENV_IDS)})")
+    parser.add_argument("--actuators", choices=("real", "ideal", "both"), default="both",
+                        help="real limits, the paper's ideal actuators, or both (default both)")
+    parser.add_argument("--out", type=Path, default=Path("results") / "compare", help="output folder")
+    add_protocol_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
+    try:
+        return _run(args)
+    except ValueError as err:
+        print(f"slidercrank compare: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from slidercrank_env import evaluation as E
+
+    actuators = ["real", "ideal"] if args.actuators == "both" else [args.actuators]
+    jobs = plan(args.policies, list(args.envs), actuators, _json_arg(args.env_kwargs, "--env-kwargs"))
+    seeds = E.default_seeds(args.episodes, args.seed_start)
+    progress = not args.no_progress
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(jobs), desc="compare", unit="policy")
+    evaluations = []
+    for spec, env_id, kwargs in jobs:
+        policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs)
+        evaluations.append(E.evaluate(policy, env_id, kwargs, seeds=seeds, name=name, progress=progress))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    _write(evaluations, args.out, seeds)
+    return 0
+
+
+def _write(evaluations, out: Path, seeds: list[int]) -> None:
+    from slidercrank_env import evaluation as E
+
+    out.mkdir(parents=True, exist_ok=True)
+    command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    table = E.markdown_table(evaluations)
+    print(f"\n{len(seeds)} episodes per row, seeds {seeds[0]}..{seeds[-1]}; mean ± 95 % CI\n")
+    print(E.text_table(evaluations))
+    (out / "comparison.md").write_text(
+        f"# Comparison\n\nCommand: `{command}`\n\n{len(seeds)} episodes per row (seeds {seeds[0]}..{seeds[-1]}), "
+        f"mean ± 95 % confidence half-width (t-distribution).\n\n{table}\n")
+    E.write_csv(evaluations, out / "comparison.csv")
+    E.write_csv(evaluations, out / "episodes.csv", per_episode=True)
+    E.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})
+    E.plot_metric_bars(evaluations, out / "comparison_bars.png")
+    groups: dict[tuple[str, str], list] = {}
+    for ev in evaluations:
+        groups.setdefault((short_id(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
+    for (env, act), evs in groups.items():
+        E.plot_time_histories(evs, out / f"time_histories_{env}_{act}.png", title=f"{env}, {act} actuators")
+        E.plot_phase_plane(evs, out / f"phase_plane_{env}_{act}.png")
+    print(f"\nwrote {out}/: comparison.md comparison.csv episodes.csv comparison.json comparison_bars.png "
+          f"and {len(groups)} time-history / phase-plane figures")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="slidercrank compare")
+    configure_parser(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

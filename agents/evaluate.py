@@ -1,0 +1,149 @@
+"""``slidercrank evaluate``: one policy (a baseline or a trained agent) on the seed protocol.
+
+Prints a table of the metrics (mean ± 95 % CI over the episodes) and writes, under
+``--out``: ``summary.csv``, ``episodes.csv``, ``evaluation.json`` (protocol, command,
+per-episode metrics), ``trajectories.npz``, ``time_histories.png`` (w(l/2), crank speed,
+V, tau) and ``phase_plane.png`` (q_1). Stable-baselines3 and torch are imported only when
+the policy is a trained agent.
+
+    slidercrank evaluate --policy fl --env SliderCrank-v0 --episodes 5 --ideal-actuators
+    slidercrank evaluate --policy agents/trained/ppo-v0/model.zip --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+ENV_IDS = ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")
+
+
+def short_id(env_id: str) -> str:
+    """``slidercrank_env:SliderCrank-v0`` -> ``SliderCrank-v0``."""
+    return env_id.split(":")[-1]
+
+
+def is_agent_spec(spec: str) -> bool:
+    """A trained agent (a .zip or a folder holding model.zip) rather than a baseline name."""
+    p = Path(spec)
+    return spec.endswith(".zip") or (p.is_dir() and (p / "model.zip").is_file())
+
+
+def default_env(spec: str) -> str:
+    """The task a baseline was designed for (SMC: constant speed), else SliderCrank-v0."""
+    return "SliderCrankConstantSpeed-v0" if spec.startswith("smc") else "SliderCrank-v0"
+
+
+def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = None,
+                options: dict | None = None):
+    """Resolve a policy spec to ``(policy, name, env_id, env_kwargs)``.
+
+    Baseline names go to :func:`baselines.make` (``options`` to its constructor); an agent
+    (``PATH.zip`` or its folder) is loaded with :func:`agents.policy.load_agent`, which
+    normalizes observations with the saved VecNormalize statistics; its env id and kwargs
+    come from its ``meta.json`` unless given."""
+    if is_agent_spec(spec):
+        from .policy import load_agent
+
+        if options:
+            raise ValueError("options: controller options apply to baselines, not to trained agents")
+        folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
+        if not (folder / "model.zip").is_file() or not (folder / "meta.json").is_file():
+            raise ValueError(f"policy: {spec} needs model.zip and meta.json (env_id, algo, env_kwargs) in {folder}")
+        agent = load_agent(spec)
+        kwargs = {**agent.env_kwargs, **dict(env_kwargs or {})}
+        return agent, agent.name, short_id(env_id or agent.env_id), kwargs
+    import baselines
+
+    if spec not in baselines.BASELINES:
+        raise ValueError(f"policy must be one of {sorted(baselines.BASELINES)} or a PATH.zip, got {spec!r}")
+    env_id = env_id or default_env(spec)
+    kwargs = dict(env_kwargs or {})
+    return baselines.make(spec, env_id, kwargs, **dict(options or {})), spec, env_id, kwargs
+
+
+def _json_arg(text: str | None, name: str) -> dict:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{name} must be a JSON object: {exc}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a JSON object, got {text!r}")
+    return value
+
+
+def add_protocol_args(parser: argparse.ArgumentParser) -> None:
+    """Options shared with ``slidercrank compare``."""
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")
+    parser.add_argument("--seed-start", type=int, default=1000,
+                        help="first seed; episode i uses seed-start + i (default 1000)")
+    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
+                        help='extra gym.make kwargs, e.g. \'{"params": {"n_modes": 2}}\'')
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True,
+                        help="fl | smc-sign | smc-eq | smc-bl | pi-dvf | open-loop | PATH.zip (trained agent)")
+    parser.add_argument("--env", default=None, metavar="ID",
+                        help="env id (default: the constant-speed task for smc-*, SliderCrank-v0 otherwise, "
+                             "the agent's own env for a .zip)")
+    parser.add_argument("--ideal-actuators", action="store_true",
+                        help="the paper's unlimited actuators (action box 1000x the limits)")
+    parser.add_argument("--options", default=None, metavar="JSON",
+                        help='baseline constructor options, e.g. \'{"k1_q": 50, "nominal_params": {"EI": 0.25}}\'')
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default results/evaluate/POLICY_ENV_ACTUATORS)")
+    add_protocol_args(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
+    try:
+        return _run(args)
+    except ValueError as err:
+        print(f"slidercrank evaluate: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from slidercrank_env import evaluation as E
+
+    env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
+    if args.ideal_actuators:
+        env_kwargs["ideal_actuators"] = True
+    policy, name, env_id, env_kwargs = load_policy(args.policy, args.env, env_kwargs,
+                                                   _json_arg(args.options, "--options"))
+    seeds = E.default_seeds(args.episodes, args.seed_start)
+    ev = E.evaluate(policy, env_id, env_kwargs, seeds=seeds, name=name, progress=not args.no_progress)
+    act = "ideal" if ev.ideal else "real"
+    out = args.out or Path("results") / "evaluate" / f"{Path(name).stem}_{short_id(env_id)}_{act}"
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"\n{name} on {env_id} ({act} actuators), {len(seeds)} episodes, seeds {seeds[0]}..{seeds[-1]}; "
+          f"mean ± 95 % CI\n")
+    print(E.text_table([ev]))
+    command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    E.write_csv([ev], out / "summary.csv")
+    E.write_csv([ev], out / "episodes.csv", per_episode=True)
+    E.write_json([ev], out / "evaluation.json", extra={"command": command, "seeds": seeds})
+    E.save_trajectories([ev], out / "trajectories.npz")
+    E.plot_time_histories([ev], out / "time_histories.png", title=f"{name} on {short_id(env_id)} ({act})")
+    E.plot_phase_plane([ev], out / "phase_plane.png")
+    print(f"\nwrote {out}/: summary.csv episodes.csv evaluation.json trajectories.npz "
+          f"time_histories.png phase_plane.png")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="slidercrank evaluate")
+    configure_parser(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

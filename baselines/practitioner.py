@@ -1,0 +1,86 @@
+"""What a practitioner would try first: PI speed control plus modal velocity feedback, and
+the open loop (the floor)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Controller, check_gain, holding_torque
+
+
+class PIModalVelocityFeedback(Controller):
+    """PI crank-speed control on the motor plus direct velocity feedback on the piezo.
+
+    * Motor: ``tau = kp e + ki integral(e dt)`` with ``e = omega_ref - theta_dot``. The
+      gains place the rigid crank's closed loop ``J s^2 + kp s + ki`` at ``speed_bandwidth``
+      rad/s with damping ratio ``speed_damping``, J the nominal crank inertia M_theta_theta
+      averaged over a turn. Anti-windup by conditional integration: the integrator holds
+      while the torque is at the action-space bound and the error pushes further into it.
+    * Piezo: ``V = -c q1_dot / g_1``: a modal force ``-c q1_dot`` adding the damping ratio
+      ``added_damping`` to mode 1 (``c = 2 added_damping omega_1 m_1``). Damping acts most
+      near resonance; below it (Omega = 0.4, the default) the forced response is mostly
+      stiffness-controlled, so velocity feedback removes only part of the deflection
+      (constant-speed task, 20 seeds: RMS 10.4 mm open loop, 7.4 mm with ideal actuators,
+      8.7 mm with the real limits).
+
+    On the constant-speed task only the piezo part runs.
+    """
+
+    name = "pi-dvf"
+    supports = (False, True)
+    slots = ("integral",)
+
+    def __init__(self, env, env_kwargs=None, *, nominal_params=None, speed_bandwidth: float = 20.0,
+                 speed_damping: float = 1.0, added_damping: float = 0.5):
+        super().__init__(env, env_kwargs, nominal_params=nominal_params)
+        p = self.nominal_params
+        wc = check_gain("speed_bandwidth", speed_bandwidth, positive=True)
+        zc = check_gain("speed_damping", speed_damping)
+        theta = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+        xi = np.zeros((theta.size, p.n_modes + 1))
+        xi[:, 0] = theta
+        self.inertia = float(np.mean(self.model.mass_matrix(xi)[:, 0, 0]))
+        self.kp = 2 * zc * wc * self.inertia
+        self.ki = wc**2 * self.inertia
+        self.added_damping = check_gain("added_damping", added_damping)
+        if p.piezo_gains[0] == 0:
+            raise ValueError("nominal_params: the piezo patch has no authority on mode 1 (g_1 = 0)")
+        self.velocity_gain = 2 * self.added_damping * p.omega_1 * p.modal_mass / p.piezo_gains[0]
+
+    def _control(self, x, st):
+        voltage = -self.velocity_gain * x["q_dot"][:, 0]
+        if self.env_info.prescribed:
+            return np.zeros_like(voltage), voltage
+        e = x["omega_ref"] - x["theta_dot"]
+        iz = self._ix["integral"]
+        torque = self.kp * e + self.ki * st[:, iz]
+        bound = self.torque_bound
+        winding = (np.abs(torque) >= bound) & (np.sign(torque) == np.sign(e))
+        st[:, iz] += np.where(winding, 0.0, e * self.env_info.dt)
+        return torque, voltage
+
+
+class OpenLoop(Controller):
+    """The floor: a constant motor torque and zero voltage.
+
+    ``torque`` [N m] defaults to ``c_theta omega_ref`` (balancing the bearing loss at the
+    reference speed read from the observation). On the constant-speed task: zero voltage.
+    """
+
+    name = "open-loop"
+    supports = (False, True)
+
+    def __init__(self, env, env_kwargs=None, *, nominal_params=None, torque: float | None = None):
+        super().__init__(env, env_kwargs, nominal_params=nominal_params)
+        if torque is not None:
+            t = float(torque) if np.isscalar(torque) else np.nan
+            if not np.isfinite(t):
+                raise ValueError(f"torque must be a finite number in N m, got {torque!r}")
+        self.torque = None if torque is None else float(torque)
+
+    def _control(self, x, st):
+        B = x["theta"].shape[0]
+        if self.env_info.prescribed:
+            return np.zeros(B), np.zeros(B)
+        torque = holding_torque(self.nominal_params, x["omega_ref"]) if self.torque is None else np.full(B, self.torque)
+        return torque, np.zeros(B)

@@ -1,0 +1,434 @@
+"""The one batched step shared by every slider-crank environment.
+
+:class:`BatchCore` holds B environments in preallocated arrays; the single env is a
+batch of one, the vector env a batch of ``num_envs``, so both run the same code and
+consume their random generator identically. A control step is ONE compiled call,
+:func:`step_kernel`: clip and scale the actions, pass them through the delay line,
+advance the physics (``physics.kernels.rk4_steps``, the project's only dynamics), then
+per env the checks, reward terms and observation. No Python or numpy work per env.
+
+Memory layout. ``W`` (float64, rows x B, state-major) holds per env, by row:
+
+- ``0 .. 2N-1``: the physical state ``[theta, q_1..q_n, theta_dot, q_dot_1..q_dot_n]``
+  (what ``physics.advance`` integrates in place);
+- ``2N + O_*``: the step's outputs (torque, voltage, w_mid, t, omega_ref, reward and
+  its four terms), contiguous so that an info dict is one copy;
+- then inputs and memory: motor torque input, step count, actuator limits, previous
+  command, the delay line and (with observation noise) this step's standard normals.
+
+``Bo`` (bool, 5 x B) holds terminated, truncated, saturated, diverged, failure. ``C``
+(float64) is the configuration (indices ``C_*``), followed by the measured-channel
+indices, their observation bounds and the packed observation spec.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from ..physics import SliderCrankModel, SliderCrankParams
+from ..physics import kernels as K
+from ..physics.model import pack
+from . import actions, observation, starting
+from .actions import action_bound, clip_action
+from .config import (EPISODE_SECONDS, MAX_ANGLE_PER_SUBSTEP, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH,
+                     layout_of, nominal_params, speed_range, substeps_for)
+from .observation import OBS_LIMIT, encode_columns
+from .starting import SteadyOrbits, orbit_state
+
+JIT = dict(cache=True, error_model="numpy", nogil=True)
+INLINE = dict(JIT, inline="always")
+
+# output rows, offsets from 2N
+O_TORQUE, O_VOLTAGE, O_WMID, O_T, O_OMREF, O_REWARD, O_VIB, O_TRACK, O_EFFORT, O_RATE = range(10)
+N_OUT = 10
+# memory rows, offsets from 2N + N_OUT
+M_TAU, M_STEPS, M_TLIM, M_VLIM, M_PREV = range(5)
+# bool rows
+B_TERM, B_TRUNC, B_SAT, B_DIV, B_FAIL = range(5)
+N_BOOL = 5
+# configuration vector
+(C_DT, C_NSUB, C_PRESCRIBED, C_BOUND, C_NACT, C_NMODES, C_DELAY, C_POS, C_HORIZON, C_WSCALE, C_WFAIL,
+ C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_PER_ENV, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
+ C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI) = range(25)
+C_FIXED = 25
+
+
+def _dependency_stamp() -> int:
+    """Hash of the other modules compiled into the kernels. numba's cache only tracks
+    this file, so the stamp, held in the kernels' closure, keys their cache entries and a
+    change of the physics kernels forces a recompile instead of running stale code."""
+    digest = hashlib.sha256()
+    for module in (K, observation, actions, starting):
+        try:
+            digest.update(Path(module.__file__).read_bytes())
+        except (OSError, TypeError):  # no source file (e.g. a zip install): numba cannot cache anyway
+            digest.update(module.__name__.encode())
+    return int(digest.hexdigest()[:15], 16)
+
+
+@njit(**INLINE)
+def _command(W, Bo, C, action, b, base):
+    """Clip the action of env b, pass it through the delay line, set torque and voltage
+    inputs, and write the effort and rate terms (computed on the clipped command)."""
+    n_act = int(C[C_NACT])
+    bound = C[C_BOUND]
+    mem = base + N_OUT
+    delay = int(C[C_DELAY])
+    ring = mem + M_PREV + n_act + int(C[C_POS]) * n_act
+    saturated = False
+    effort = 0.0
+    rate = 0.0
+    W[mem + M_TAU, b] = 0.0
+    for j in range(n_act):
+        a, clipped = clip_action(action[b * n_act + j], bound)
+        saturated = saturated or clipped
+        d = 0.5 * (a - W[mem + M_PREV + j, b])
+        effort += a * a
+        rate += d * d
+        W[mem + M_PREV + j, b] = a
+        applied = a
+        if delay > 0:
+            applied = W[ring + j, b]
+            W[ring + j, b] = a
+        if j == n_act - 1:
+            W[base + O_VOLTAGE, b] = applied * W[mem + M_VLIM, b]
+        else:
+            W[mem + M_TAU, b] = applied * W[mem + M_TLIM, b]
+    W[base + O_EFFORT, b] = effort / n_act
+    W[base + O_RATE, b] = rate / n_act
+    Bo[B_SAT, b] = saturated
+
+
+@njit(**INLINE)
+def _observe(W, C, obs, cols, base):
+    """Encode the observations of the envs ``cols`` (plus noise on the measured
+    channels, clipped to the observation bounds) into their rows of ``obs``."""
+    n_act = int(C[C_NACT])
+    prev = base + N_OUT + M_PREV
+    n_meas = int(C[C_NMEAS])
+    encode_columns(obs, W, cols, base + O_OMREF, prev, n_act, C, C_FIXED + 2 * n_meas)
+    sigma = C[C_NOISE]
+    if sigma > 0.0:
+        noise = prev + n_act * (1 + int(C[C_DELAY]))
+        for m in range(n_meas):
+            i = int(C[C_FIXED + m])
+            hi = C[C_FIXED + n_meas + m]
+            for k in range(cols.shape[0]):
+                b = cols[k]
+                v = obs[b, i] + sigma * W[noise + m, b]
+                obs[b, i] = min(max(v, -hi), hi)
+
+
+@njit(**INLINE)
+def _midspan(W, PM, b, n):
+    p = b if PM.shape[0] > 1 else 0
+    w = 0.0
+    for i in range(n):
+        w += PM[p, i, K.PM_MID] * W[1 + i, b]
+    return w
+
+
+@njit(**INLINE)
+def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols):
+    """After the physics, for the envs b0 <= b < b1: step count and time, the failure and
+    divergence checks, reward terms, reward and truncation. Writes the indices of the envs
+    that did not diverge (whose observation is to be updated) into ``cols``; returns their
+    number. The configuration is read into locals once (W and C could alias)."""
+    N = n + 1
+    dt, w_scale, w_fail = C[C_DT], C[C_WSCALE], C[C_WFAIL]
+    max_speed, q_max, qd_max = C[C_MAX_SPEED], C[C_QMAX], C[C_QDMAX]
+    w_v, w_t, w_e, w_r = C[C_WV], C[C_WT], C[C_WE], C[C_WR]
+    c_fail, k_pen, horizon = C[C_CFAIL], C[C_PENALTY_STEPS], C[C_HORIZON]
+    tracking = C[C_PRESCRIBED] == 0.0
+    r_steps = base + N_OUT + M_STEPS
+    m = 0
+    for b in range(b0, b1):
+        steps = W[r_steps, b] + 1.0
+        W[r_steps, b] = steps
+        W[base + O_T, b] = steps * dt
+        nan_if_not_finite = 0.0
+        for i in range(2 * N):
+            nan_if_not_finite += 0.0 * W[i, b]
+        finite = nan_if_not_finite == 0.0
+        absurd = (not finite) | (abs(W[N, b]) > max_speed)
+        for i in range(n):
+            absurd |= (abs(W[1 + i, b]) > q_max) | (abs(W[N + 1 + i, b]) > qd_max)
+        w_mid = _midspan(W, PM, b, n)
+        vib = (w_mid / w_scale) ** 2
+        track = 0.0
+        if tracking:
+            om = W[base + O_OMREF, b]
+            track = abs(W[N, b] - om) / om
+        W[base + O_WMID, b] = w_mid
+        W[base + O_VIB, b] = vib
+        W[base + O_TRACK, b] = track
+        failure = finite & (abs(w_mid) > w_fail)
+        if absurd | failure:
+            W[base + O_REWARD, b] = -c_fail * max(k_pen - steps + 1.0, 1.0)
+        else:
+            W[base + O_REWARD, b] = -(w_v * vib + w_t * track + w_e * W[base + O_EFFORT, b]
+                                      + w_r * W[base + O_RATE, b])
+        Bo[B_DIV, b] = absurd
+        Bo[B_FAIL, b] = failure
+        Bo[B_TERM, b] = absurd | failure
+        Bo[B_TRUNC, b] = (horizon > 0.0) & (steps >= horizon)
+        cols[m] = b
+        m += 0 if absurd else 1
+    return m
+
+
+def _build_kernels(stamp: int):
+    @njit(**JIT)
+    def step_kernel(W, Bo, C, PS, PM, action, obs):
+        """One control step of every env. Returns -1 (nothing changed) if an action is
+        not finite, else the number of envs that terminated or truncated."""
+        stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
+        for k in range(action.shape[0]):
+            if not np.isfinite(action[k]):
+                return -1
+        B = W.shape[1]
+        n = int(C[C_NMODES])
+        base = 2 * (n + 1)
+        Y = W[:base]
+        tau = W[base + N_OUT + M_TAU]
+        volt = W[base + O_VOLTAGE]
+        torque = W[base + O_TORQUE]
+        dt = C[C_DT]
+        n_sub = int(C[C_NSUB])
+        prescribed = C[C_PRESCRIBED] != 0.0
+        per_env = C[C_PER_ENV] != 0.0
+        cols = np.empty(min(B, K.BLOCK), dtype=np.int64)
+        ended = 0
+        for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
+            b1 = min(b0 + K.BLOCK, B)
+            for b in range(b0, b1):
+                _command(W, Bo, C, action, b, base)
+            if per_env:
+                for b in range(b0, b1):
+                    K.rk4_steps(Y[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b], PM[b],
+                                torque[b:b + 1])
+            else:
+                K.rk4_steps(Y[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[0], PM[0],
+                            torque[b0:b1])
+            m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols)
+            _observe(W, C, obs, cols[:m], base)
+            for b in range(b0, b1):
+                ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]
+        if C[C_DELAY] > 0.0:
+            C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
+        return ended
+
+    @njit(**JIT)
+    def reset_kernel(W, Bo, C, PM, obs, index, theta0, q1, omega, noise, limits, table, at_speed, sigma):
+        """Start episodes in the envs ``index`` from the drawn crank angles, standard
+        normals for the mode-1 deflection (times ``sigma``), speeds and first noise;
+        "at_speed" interpolates the steady orbit ``table`` (see :mod:`.starting`)."""
+        stamp  # noqa: B018
+        n = int(C[C_NMODES])
+        N = n + 1
+        base = 2 * N
+        n_act = int(C[C_NACT])
+        noise_row = base + N_OUT + M_PREV + n_act * (1 + int(C[C_DELAY]))
+        w_lo, w_hi = C[C_ORBIT_LO], C[C_ORBIT_HI]
+        steady = np.empty(2 * n)
+        for j in range(index.shape[0]):
+            b = index[j]
+            for r in range(noise_row):
+                W[r, b] = 0.0
+            for r in range(Bo.shape[0]):
+                Bo[r, b] = False
+            W[0, b] = theta0[j]
+            if at_speed:
+                W[N, b] = omega[j]
+                orbit_state(table, w_lo, w_hi, omega[j], theta0[j], steady)
+                for i in range(n):
+                    W[1 + i, b] = steady[i]
+                    W[N + 1 + i, b] = steady[n + i]
+            W[1, b] += sigma * q1[j]
+            W[base + O_OMREF, b] = omega[j]
+            p = b if limits.shape[1] > 1 else 0
+            W[base + N_OUT + M_TLIM, b] = limits[0, p]
+            W[base + N_OUT + M_VLIM, b] = limits[1, p]
+            for m in range(noise.shape[0]):
+                W[noise_row + m, b] = noise[m, j]
+            W[base + O_WMID, b] = _midspan(W, PM, b, n)
+        _observe(W, C, obs, index, base)
+
+    return step_kernel, reset_kernel
+
+
+step_kernel, reset_kernel = _build_kernels(_dependency_stamp())
+
+
+
+class BatchCore:
+    """B slider-crank environments of one task and config in preallocated arrays.
+
+    ``config`` is a resolved config (:func:`~slidercrank_env.envs.config.env_config`);
+    ``horizon`` the time limit in steps (sets ``truncated``), None for none (the single
+    env, where gym.make's TimeLimit truncates).
+    """
+
+    def __init__(self, config: dict, prescribed: bool, num_envs: int, horizon: int | None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.config = config
+        self.prescribed = bool(prescribed)
+        self.num_envs = B = int(num_envs)
+        self.params: SliderCrankParams = nominal_params(config)
+        self.model = SliderCrankModel(self.params)
+        self.layout = layout_of(config, self.prescribed)
+        self.dt: float = config["dt"]
+        self.n_sub = substeps_for(config, self.params)
+        p, lay = self.params, self.layout
+        self.n, self.n_act, self.delay = p.n_modes, lay.n_actions, config["action_delay"]
+        self.base = 2 * (self.n + 1)
+        self.mem = self.base + N_OUT
+        self.measured = lay.measured
+        self.noise_rows = len(self.measured) if config["obs_noise"] > 0 else 0
+        self.noise_row = self.mem + M_PREV + self.n_act * (1 + self.delay)
+        self.W = np.zeros((self.noise_row + self.noise_rows, B))
+        self.Bo = np.zeros((N_BOOL, B), dtype=np.bool_)
+        self.obs = np.zeros((B, lay.size), dtype=np.float32)
+        self.randomize = config["randomize"]
+        ps, pm = self.model.packed
+        copies = B if self.randomize else 1
+        self.PS = np.repeat(ps[None], copies, axis=0)
+        self.PM = np.repeat(pm[None], copies, axis=0)
+        self.factors = np.ones((B, len(self.randomize)))
+        self.limits = np.empty((2, copies))
+        self.limits[0], self.limits[1] = self.params.torque_limit, self.params.voltage_limit
+        self.C = self._config_vector(horizon)
+        self.orbits = SteadyOrbits(self.model, *self.speed_range()) if config["start"] == "at_speed" else None
+        self._table = self.orbits.table if self.orbits is not None else np.zeros((1, 1, 2 * self.n))
+        if self.orbits is not None:
+            self.C[C_ORBIT_LO], self.C[C_ORBIT_HI] = self.orbits.speed_span
+        self._no_noise = np.zeros((0, 0))
+        w1, rng = self.params.omega_1, config["omega_ref_range"]
+        self._omega_range = None if rng is None else (rng[0] * w1, rng[1] * w1)
+        self._omega_fixed = np.full(B, config["omega_ref"] * w1)
+        self._at_speed = self.orbits is not None
+        self._sigma = float(config["initial_deflection"])
+        self._factor_range = np.array(list(self.randomize.values())).T.reshape(2, -1)
+        self.action_shape = (B * self.n_act,)
+
+    def _config_vector(self, horizon: int | None) -> np.ndarray:
+        cfg, p, lay = self.config, self.params, self.layout
+        w = cfg["reward_weights"]
+        w_scale, w_fail = W_SCALE_PER_LENGTH * p.l, W_FAIL_PER_LENGTH * p.l
+        c = np.zeros(C_FIXED)
+        c[C_DT], c[C_NSUB], c[C_PRESCRIBED] = self.dt, self.n_sub, float(self.prescribed)
+        c[C_BOUND], c[C_NACT], c[C_NMODES] = action_bound(cfg["ideal_actuators"]), self.n_act, self.n
+        c[C_DELAY], c[C_POS] = self.delay, 0.0
+        c[C_WSCALE], c[C_WFAIL] = w_scale, w_fail
+        c[C_WV], c[C_WT], c[C_WE], c[C_WR] = w["vibration"], w.get("tracking", 0.0), w["effort"], w["rate"]
+        c[C_CFAIL] = self.worst_step_cost
+        c[C_PENALTY_STEPS] = self.penalty_steps
+        c[C_NOISE], c[C_PER_ENV] = cfg["obs_noise"], float(bool(self.randomize))
+        c[C_MAX_SPEED] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
+        c[C_QMAX], c[C_QDMAX] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
+        c[C_NMEAS] = len(self.measured)
+        high = lay.bounds(cfg["obs_noise"], cfg["ideal_actuators"])[1].astype(np.float64)
+        c = np.concatenate([c, self.measured.astype(np.float64), high[self.measured], lay.packed])
+        self._c_horizon(c, horizon)
+        return c
+
+    @property
+    def worst_step_cost(self) -> float:
+        """Cost of a step at the worst value of each term short of failure: vibration
+        (w_fail/w_scale)² = 2.25, tracking 1 (crank stopped), effort 1, rate 1."""
+        w = self.config["reward_weights"]
+        return (w["vibration"] * (W_FAIL_PER_LENGTH / W_SCALE_PER_LENGTH) ** 2 + w.get("tracking", 0.0)
+                + w["effort"] + w["rate"])
+
+    @property
+    def penalty_steps(self) -> int:
+        """K of the failure penalty: the steps of a default episode, round(5 s / dt)."""
+        return max(1, round(EPISODE_SECONDS / self.dt))
+
+    @staticmethod
+    def _c_horizon(c: np.ndarray, horizon: int | None) -> None:
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                    or horizon < 1):
+            raise ValueError(f"max_episode_steps must be a positive integer or None, got {horizon!r}")
+        c[C_HORIZON] = 0.0 if horizon is None else float(horizon)
+
+    def set_horizon(self, horizon: int | None) -> None:
+        self._c_horizon(self.C, horizon)
+
+    # ----- reset -----------------------------------------------------------------
+    def reset(self, index: np.ndarray, rng: np.random.Generator) -> None:
+        """Start new episodes in the envs ``index`` (sorted int64 array). Random draws, in
+        this order: uniforms for the parameter factors (k x fields sorted by name), uniforms
+        for the crank angle and (with a range) the reference speed ((1 or 2) x k), normals
+        for the initial mode-1 deflection (k), then for the first observation noise.
+        "at_speed" starts on the steady orbit of the nominal rod (:mod:`.starting`)."""
+        k = len(index)
+        if self.randomize:
+            lo, hi = self._factor_range
+            self.factors[index] = lo + (hi - lo) * rng.random((k, len(lo)))
+            for b in index:
+                self._set_episode_params(int(b))
+        u = rng.random((1 if self._omega_range is None else 2, k))
+        theta0 = 2 * math.pi * u[0]
+        if self._omega_range is None:
+            omega = self._omega_fixed[:k]
+        else:
+            lo, hi = self._omega_range
+            omega = lo + (hi - lo) * u[1]
+        q1 = rng.standard_normal(k)
+        noise = rng.standard_normal((self.noise_rows, k)) if self.noise_rows else self._no_noise
+        reset_kernel(self.W, self.Bo, self.C, self.PM, self.obs, index, theta0, q1, omega, noise, self.limits,
+                     self._table, self._at_speed, self._sigma)
+
+    def episode_params(self, b: int = 0) -> SliderCrankParams:
+        """Physical parameters of env b's current episode (the nominal ones unless randomized)."""
+        if not self.randomize:
+            return self.params
+        changes = {k: getattr(self.params, k) * f for k, f in zip(self.randomize, self.factors[b])}
+        return self.params.replace(**changes)
+
+    def _set_episode_params(self, b: int) -> None:
+        q = self.episode_params(b)
+        self.PS[b], self.PM[b] = pack(q)
+        self.limits[:, b] = q.torque_limit, q.voltage_limit
+
+    # ----- step ------------------------------------------------------------------
+    def step(self, action: np.ndarray, rng: np.random.Generator) -> int:
+        """Advance every env by one control period; ``action`` flat (B * n_actions,).
+        Returns the number of envs that terminated or truncated."""
+        if self.noise_rows:
+            rng.standard_normal(out=self.W[self.noise_row:])
+        ended = step_kernel(self.W, self.Bo, self.C, self.PS, self.PM, action, self.obs)
+        if ended < 0:
+            raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
+        return ended
+
+    def flat_action(self, action, shape: tuple[int, ...]) -> np.ndarray:
+        """``action`` (of ``shape``) as the kernel's flat float array (the slow path)."""
+        try:
+            a = np.asarray(action)
+            if a.dtype not in (np.float32, np.float64):
+                a = a.astype(np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be an array of numbers, got {action!r}") from None
+        if a.shape != shape:
+            raise ValueError(f"action must have shape {shape}, got {a.shape}")
+        return np.ascontiguousarray(a.reshape(-1))
+
+    # ----- views -----------------------------------------------------------------
+    @property
+    def info_rows(self) -> int:
+        return self.base + N_OUT
+
+    def state(self, b: int = 0) -> np.ndarray:
+        """Physical state y of env b (copy), SI."""
+        return self.W[:self.base, b].copy()
+
+    def speed_range(self) -> tuple[float, float]:
+        return speed_range(self.config, self.params.omega_1)

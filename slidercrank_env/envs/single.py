@@ -1,0 +1,419 @@
+"""The single (non-vector) Gymnasium environments: a batch of one of :class:`BatchCore`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..physics import SliderCrankModel, SliderCrankParams
+from .actions import action_bound
+from .config import CONSTANT_SPEED, V0, env_config
+from .core import B_DIV, B_FAIL, B_SAT, B_TERM, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, O_TORQUE, \
+    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, step_kernel
+from .observation import ObservationLayout
+
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+RENDER_MODES = ("human", "rgb_array")
+
+
+def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None:
+    if render_mode is not None and render_mode not in modes:
+        raise ValueError(f"render_mode must be None or one of {modes}, got {render_mode!r}")
+    return render_mode
+
+
+class _SliderCrankBase(gym.Env):
+    """Shared implementation; the subclasses' docstrings are the specifications."""
+
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 100}
+    _task: str = V0
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any):
+        self.render_mode = check_render_mode(render_mode)
+        cfg = env_config(self._task, **kwargs)
+        self._core = core = BatchCore(cfg, self._task == CONSTANT_SPEED, num_envs=1, horizon=None)
+        lay = core.layout
+        bound = action_bound(cfg["ideal_actuators"])
+        self.action_space = spaces.Box(-bound, bound, shape=(lay.n_actions,), dtype=np.float32)
+        low, high = lay.bounds(cfg["obs_noise"], cfg["ideal_actuators"])
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self._started = False
+        self._viewer = None
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """Views into the core's arrays read by ``step`` (rebuilt after unpickling)."""
+        core = self._core
+        n, base = core.n, core.base
+        self._values = core.W[:core.info_rows, 0]
+        self._flags = core.Bo[:, 0]
+        self._obs = core.obs[0]
+        self._q = core.W[1:n + 1, 0]
+        self._q_dot = core.W[n + 2:base, 0]
+        self._kernel_args = (core.W, core.Bo, core.C, core.PS, core.PM)
+        self._rows = (n + 1,) + tuple(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
+                                                          O_EFFORT, O_RATE, O_OMREF, O_REWARD))
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_kernel_args"):
+            state.pop(key, None)
+        state["_viewer"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
+
+    # ----- contract attributes -----------------------------------------------------
+    @property
+    def params(self) -> SliderCrankParams:
+        """Nominal physical parameters (before per-episode randomization)."""
+        return self._core.params
+
+    @property
+    def episode_params(self) -> SliderCrankParams:
+        """Physical parameters of the current episode (differ from ``params`` only with ``randomize``)."""
+        return self._core.episode_params(0)
+
+    @property
+    def model(self) -> SliderCrankModel:
+        return self._core.model
+
+    @property
+    def layout(self) -> ObservationLayout:
+        return self._core.layout
+
+    @property
+    def dt(self) -> float:
+        """Control period [s]."""
+        return self._core.dt
+
+    @property
+    def n_substeps(self) -> int:
+        """RK4 sub-steps per control period."""
+        return self._core.n_sub
+
+    @property
+    def config(self) -> dict:
+        """The resolved, JSON-able keyword arguments (``gym.make(id, **env.unwrapped.config)``
+        rebuilds the task)."""
+        return self._core.config
+
+    @property
+    def omega_ref(self) -> float:
+        """Reference (SliderCrank-v0) or prescribed (constant-speed) crank speed of the episode [rad/s]."""
+        return float(self._core.W[self._core.base + O_OMREF, 0])
+
+    @property
+    def state(self) -> np.ndarray:
+        """Physical state ``[theta, q_1..q_n, theta_dot, q_dot_1..q_dot_n]`` (SI, a copy)."""
+        return self._core.state(0)
+
+    # ----- Gymnasium API -------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"reset takes no options, got {options!r}")
+        self._core.reset(np.zeros(1, dtype=np.int64), self.np_random)
+        self._started = True
+        if self.render_mode == "human":
+            self.render()
+        return self._obs.copy(), self._info(self._values.tolist(), self._flags.tolist())
+
+    def step(self, action):
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        # the hot path: one compiled call, then a few list look-ups (see envs/core.py)
+        a = action
+        if type(a) is not np.ndarray or a.shape != self._core.action_shape or a.dtype not in _FLOATS:
+            a = self._core.flat_action(a, self.action_space.shape)
+        if self._core.noise_rows:
+            self._np_random.standard_normal(out=self._core.W[self._core.noise_row:])
+        if step_kernel(*self._kernel_args, a, self._core.obs) < 0:
+            raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
+        v = self._values.tolist()
+        f = self._flags.tolist()
+        if self.render_mode == "human":
+            self.render()
+        return self._obs.copy(), v[self._rows[-1]], f[B_TERM], False, self._info(v, f)
+
+    def _info(self, v: list, f: list) -> dict:
+        thd, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref, _ = self._rows
+        return {
+            "theta": v[0], "theta_dot": v[thd], "q": self._q.copy(), "q_dot": self._q_dot.copy(),
+            "w_mid": v[w_mid], "t": v[t], "torque": v[torque], "voltage": v[voltage], "saturated": f[B_SAT],
+            "reward_terms": {"vibration": v[vib], "tracking": v[track], "effort": v[effort], "rate": v[rate]},
+            "diverged": f[B_DIV], "failure": f[B_FAIL], "omega_ref": v[omega_ref],
+        }
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        from .rendering import HumanViewer, frame_of_core
+
+        frame = frame_of_core(self._core, 0)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._viewer is None:
+            self._viewer = HumanViewer(title=self._task, fps=self.metadata["render_fps"])
+        self._viewer.show(frame)
+        return None
+
+    def close(self):
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+
+class SliderCrankEnv(_SliderCrankBase):
+    r"""
+    ## Description
+
+    A flexible slider-crank mechanism: a motor turns the crank (length ``r``), a flexible
+    connecting rod (length ``l``, pinned at both ends) drives a slider along a rail, and
+    two piezoelectric layers bonded on the rod bend it with a voltage. The rod vibrates
+    from the crank's motion. The task: run the crank at a reference speed ω_ref (default
+    0.4 ω1, ω1 the rod's first natural frequency) while suppressing the rod's vibration,
+    with a torque-limited motor and a voltage-limited piezo actuator. Physical model,
+    parameters and the seed paper's corrections: ``MODEL.md`` (docs/model.md).
+
+    ## Dynamics
+
+    Coordinates ξ = [θ, q_1..q_n]: crank angle and the amplitudes of ``n`` pinned-pinned
+    bending modes, w(x, t) = Σ q_i(t) sin(iπx/l). Lagrange's equations (MODEL.md §3)
+
+        M(ξ) ξ̈ + h(ξ, ξ̇) = [τ − c_θ θ̇,  c_V V (φ_i'(x2) − φ_i'(x1)) − 2 ζ_i ω_i m_i q̇_i]
+
+    with motor torque τ and piezo voltage V held constant over each control period
+    (zero-order hold, dt = 10 ms) and integrated by classical RK4 with enough sub-steps
+    that ω_max h <= 0.3 (one for the default one-mode paper rod). Optional fidelity: the
+    rod's axial load (MODEL.md §4), ``params={"axial_load": True}``.
+
+    ## Action Space
+
+    ``Box(-1, 1, (2,), float32)``; one unit is the actuator limit. Actions outside the
+    box are clipped (``info["saturated"]`` says so). With ``ideal_actuators=True`` the box
+    is [-1000, 1000] and nothing inside it is clipped.
+
+    | Num | Action        | Unit of 1.0                 | Min | Max |
+    |-----|---------------|-----------------------------|-----|-----|
+    | 0   | motor torque  | torque_limit (1 N m)        | -1  | 1   |
+    | 1   | piezo voltage | voltage_limit (1000 V)      | -1  | 1   |
+
+    ## Observation Space
+
+    ``Box(low, high, (4 + 2n + 2,), float32)`` (8 for one mode), normalised:
+
+    | Num          | Observation                      | Unit      | Divided by | Min  | Max |
+    |--------------|----------------------------------|-----------|------------|------|-----|
+    | 0            | cos θ                            | -         | -          | -1   | 1   |
+    | 1            | sin θ                            | -         | -          | -1   | 1   |
+    | 2            | crank speed θ̇                   | rad/s     | ω1         | -100 | 100 |
+    | 3            | reference speed ω_ref            | rad/s     | ω1         | -100 | 100 |
+    | 4..3+n       | modal amplitudes q_i             | m         | r          | -100 | 100 |
+    | 4+n..3+2n    | modal velocities q̇_i            | m/s       | r ω1       | -100 | 100 |
+    | 4+2n         | previous torque action (clipped) | -         | -          | -1   | 1   |
+    | 5+2n         | previous voltage action (clipped)| -         | -          | -1   | 1   |
+
+    ``observation="sensors"`` keeps only what hardware measures: cos θ, sin θ, θ̇/ω1
+    (encoder), ω_ref/ω1, the mid-span strain (t_b/2) w''(l/2) divided by (t_b/2)(π/l)² r
+    (the strain of mode 1 at q_1 = r; with one mode it equals -q_1/r), and the two
+    previous actions (7 channels). ``obs_noise`` adds Gaussian noise of that standard
+    deviation (observation units) to the measured channels (not to ω_ref, not to the
+    previous actions); the bounds widen by 6 standard deviations and the noisy value is
+    clipped to them. ``env.unwrapped.layout`` encodes and decodes observations.
+
+    ## Rewards
+
+    With a = the clipped action, a⁻ the previous one, w_scale = l/15 (20 mm):
+
+        r = −( w_v (w(l/2)/w_scale)² + w_t |θ̇ − ω_ref|/ω_ref + w_e mean_j a_j² + w_r mean_j ((a_j − a⁻_j)/2)² )
+
+    Default weights w_v = 1, w_t = 3, w_e = 0.05, w_r = 0.05 (``reward_weights``). The
+    reward is 0 at perfect control; the open-loop rod at constant 0.4 ω1 costs about 0.3
+    per step. Each term is at most about 1 in normal operation (vibration at most 2.25
+    before failure, tracking 1 with the crank stopped, effort and rate at most 1).
+    Tracking is the absolute, not the squared, relative speed error: the vibration grows
+    about like ω⁵ near 0.4 ω1 (the 2ω resonance lies at 0.5 ω1), and a squared error would
+    always pay the agent to run slow; with weight 3 it does not. On a terminating step
+    (failure or divergence) the reward is −c_fail max(K − k + 1, 1), k the step number and
+    K = 5 s / dt = 500 the default episode length, with c_fail = 2.25 w_v + w_t + w_e + w_r
+    = 5.35 the worst cost of a surviving step: failing never pays within 5 s. The
+    unweighted terms are in ``info["reward_terms"]`` ("vibration", "tracking", "effort",
+    "rate").
+
+    ## Starting State
+
+    θ ~ U[0, 2π); ω_ref = ``omega_ref`` ω1, or uniform in ``omega_ref_range`` ω1.
+    ``start="at_speed"`` (default): θ̇ = ω_ref and the rod on its steady forced vibration
+    of constant-speed running at that angle (the periodic orbit of the prescribed-speed
+    model of the nominal rod, computed at construction; see ``envs/starting.py``), as if
+    the machine had been running; ``start="rest"``: θ̇ = 0, rod undeflected. Then q_1 +=
+    N(0, σ²) with σ = ``initial_deflection`` (1 mm). Previous action and delay line 0.
+    Note that ω_ref near 0.5 ω1 (the 2ω resonance) starts beyond the failure bound.
+
+    ## Episode End
+
+    Terminated on physical failure, |w(l/2)| > l/10 (30 mm, the end of small-deflection
+    theory; the uncontrolled rod at constant 0.4 ω1 peaks at 18.5 mm on its steady orbit,
+    24 mm when started undeflected), ``info["failure"]``, or on numerical divergence,
+    ``info["diverged"]``: a non-finite state, |θ̇| > 100 ω1 or more than 1 rad of crank
+    turn per RK4 sub-step, |q_i| > min(l, 100 r), |q̇_i| > 100 r ω1.
+    A diverged step returns the last finite observation (never NaN); ``info`` still holds
+    the true state. Truncated at 500 steps (5 s) by the TimeLimit of ``gym.make``.
+
+    The crank must be driven from the first step: the rod and slider make the crank's
+    inertia vary about 3:1 over a revolution, so with zero torque its speed swings by
+    ±40 % or more, through the 2ω resonance at 0.5 ω1, and the rod fails in most episodes
+    (13 of 20 seeds, after 0.25-1 s). A proportional speed loop, torque action =
+    5 (ω_ref − θ̇)/ω_ref, with zero voltage keeps the rod's peak near 25 mm (20 of 20).
+
+    ## Arguments
+
+    ``gym.make("SliderCrank-v0", **kwargs)``, JSON-able, validated at construction
+    (unknown names raise ``ValueError``); ``env.unwrapped.config`` is the resolved dict.
+
+    - ``params``: dict for ``SliderCrankParams.from_dict``: ``{"preset": "paper" |
+      "steel_strip", "n_modes": n, "axial_load": bool, "torque_limit": ..., "voltage_limit":
+      ..., <any field>: value}`` (default: the paper preset, one mode). Note: the
+      "steel_strip" rod with ``axial_load`` buckles from the slider's inertia above about
+      0.14 ω1 (MODEL.md §5), so at the default speed it fails at once.
+    - ``omega_ref`` (0.4): reference speed in units of ω1; ``omega_ref_range`` ([lo, hi] in
+      ω1 or None): draw it uniformly per episode.
+    - ``ideal_actuators`` (False): unlimited actuators (action box ±1000).
+    - ``randomize`` ({field: [lo, hi]}): per-episode multiplicative factors of parameters,
+      uniform; ``env.unwrapped.params`` stays nominal, ``episode_params`` has the drawn ones.
+    - ``obs_noise`` (0): noise standard deviation, in observation units.
+    - ``action_delay`` (0): actions act this many control steps late (zeros before).
+    - ``start`` ("at_speed" | "rest"), ``initial_deflection`` (1e-3 m).
+    - ``observation`` ("state" | "sensors"), ``reward_weights`` ({"vibration", "tracking",
+      "effort", "rate"}), ``dt`` (0.01 s), ``render_mode`` (None | "rgb_array" | "human").
+
+    Actions must be finite: NaN or inf raises ``ValueError``.
+
+    ## Version History
+
+    * v0: Initial version.
+
+    ## Example
+
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import slidercrank_env
+    >>> env = gym.make("SliderCrank-v0")
+    >>> env
+    <TimeLimit<OrderEnforcing<PassiveEnvChecker<SliderCrankEnv<SliderCrank-v0>>>>>
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, obs.dtype
+    ((8,), dtype('float32'))
+    >>> obs, reward, terminated, truncated, info = env.step(np.array([0.2, 1.5], dtype=np.float32))
+    >>> round(info["torque"], 6), info["voltage"], info["saturated"]
+    (0.2, 1000.0, True)
+    >>> sorted(info["reward_terms"])
+    ['effort', 'rate', 'tracking', 'vibration']
+    """
+
+    _task = V0
+
+
+class SliderCrankConstantSpeedEnv(_SliderCrankBase):
+    r"""
+    ## Description
+
+    The flexible slider-crank of ``SliderCrank-v0`` with the crank speed prescribed: the
+    crank turns at a constant ω (default 0.4 ω1) whatever the rod does (an ideal speed
+    controller; the paper's §3.4, §4.2), and the only action is the piezo voltage. The
+    task: suppress the rod's vibration. Physical model: ``MODEL.md`` (docs/model.md).
+
+    ## Dynamics
+
+    θ(t) = θ0 + ω t is imposed and only the modal rows of M(ξ) ξ̈ + h = Q (MODEL.md §3)
+    are integrated; for one mode and g = 0 this is the damped Hill equation
+
+        q̈ + 2ζ ω1 q̇ + (ω1² − ω² p²) q = ω² F(θ) + c_V V (φ'(x2) − φ'(x1)) / m_1,
+
+    forced at ω and 2ω (resonances at ω ≈ ω1 and ≈ ω1/2). The motor torque that imposes
+    the speed is reported in ``info["torque"]``. Voltage held over each control period
+    (dt = 10 ms), classical RK4 sub-steps with ω_max h <= 0.3.
+
+    ## Action Space
+
+    ``Box(-1, 1, (1,), float32)``, clipped (``info["saturated"]``); ``ideal_actuators=True``
+    gives the box [-1000, 1000], unclipped inside.
+
+    | Num | Action        | Unit of 1.0            | Min | Max |
+    |-----|---------------|------------------------|-----|-----|
+    | 0   | piezo voltage | voltage_limit (1000 V) | -1  | 1   |
+
+    ## Observation Space
+
+    ``Box(low, high, (3 + 2n + 1,), float32)`` (6 for one mode), normalised:
+
+    | Num        | Observation                       | Unit  | Divided by | Min  | Max |
+    |------------|-----------------------------------|-------|------------|------|-----|
+    | 0          | cos θ                             | -     | -          | -1   | 1   |
+    | 1          | sin θ                             | -     | -          | -1   | 1   |
+    | 2          | crank speed ω                     | rad/s | ω1         | -100 | 100 |
+    | 3..2+n     | modal amplitudes q_i              | m     | r          | -100 | 100 |
+    | 3+n..2+2n  | modal velocities q̇_i             | m/s   | r ω1       | -100 | 100 |
+    | 3+2n       | previous voltage action (clipped) | -     | -          | -1   | 1   |
+
+    ``observation="sensors"``: cos θ, sin θ, ω/ω1, the scaled mid-span strain (see
+    ``SliderCrank-v0``) and the previous action (5 channels). ``obs_noise`` as in
+    ``SliderCrank-v0`` (on all channels but the previous action).
+
+    ## Rewards
+
+    With a the clipped action, a⁻ the previous one, w_scale = l/15 (20 mm):
+
+        r = −( w_v (w(l/2)/w_scale)² + w_e a² + w_r ((a − a⁻)/2)² )
+
+    Default weights w_v = 1, w_e = 0.05, w_r = 0.05 (``reward_weights``; there is no
+    tracking term, ``info["reward_terms"]["tracking"]`` is 0). 0 at perfect control,
+    about −0.3 per step open loop at 0.4 ω1. A terminating step gives −c_fail max(K − k + 1,
+    1) with c_fail = 2.25 w_v + w_e + w_r = 2.35 and K = 5 s / dt = 500.
+
+    ## Starting State
+
+    θ ~ U[0, 2π), the crank at its prescribed speed ω = ``omega_ref`` ω1 (or uniform in
+    ``omega_ref_range`` ω1), the rod on its steady forced vibration at that speed and
+    angle (as ``SliderCrank-v0``'s "at_speed"), plus q_1 += N(0, σ²) (σ =
+    ``initial_deflection``, 1 mm); previous action and delay line 0.
+
+    ## Episode End
+
+    Terminated on failure, |w(l/2)| > l/10 (30 mm; open loop at 0.4 ω1 peaks at 18.5 mm),
+    or divergence (non-finite state, |q_i| > min(l, 100 r), |q̇_i| > 100 r ω1), with
+    ``info["failure"]`` / ``info["diverged"]``; a diverged step returns the last finite
+    observation. Truncated at 500 steps (5 s) by the TimeLimit of ``gym.make``.
+
+    ## Arguments
+
+    As ``SliderCrank-v0``, where ``omega_ref`` / ``omega_ref_range`` set the prescribed
+    speed, ``start`` accepts only "at_speed", and ``reward_weights`` has no "tracking".
+    NaN or inf actions raise ``ValueError``.
+
+    ## Version History
+
+    * v0: Initial version.
+
+    ## Example
+
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import slidercrank_env
+    >>> env = gym.make("SliderCrankConstantSpeed-v0", omega_ref=0.3)
+    >>> obs, info = env.reset(seed=1)
+    >>> round(info["theta_dot"] / env.unwrapped.params.omega_1, 6)
+    0.3
+    >>> obs, reward, terminated, truncated, info = env.step(np.array([0.5], dtype=np.float32))
+    >>> info["voltage"], info["reward_terms"]["tracking"]
+    (500.0, 0.0)
+    """
+
+    _task = CONSTANT_SPEED

@@ -1,0 +1,488 @@
+"""The evaluation protocol: seeded rollouts of any policy, per-episode metrics, aggregates.
+
+Any object with stable-baselines3's ``predict(observation, state, episode_start,
+deterministic) -> (action, state)`` can be evaluated: the baselines, a trained SB3 model,
+or a wrapper that normalizes observations before calling a model (``agents.policy``
+provides one for VecNormalize statistics), so this module needs no RL library.
+
+Protocol. One single (non-vector) environment, made once with ``gym.make(env_id,
+**env_kwargs)``; episode ``i`` starts from ``env.reset(seed=seeds[i])`` with the default
+seed list ``1000, 1001, ...`` (:func:`default_seeds`), so every policy sees the same
+initial conditions and per-episode randomization. The policy gets single observations,
+its state carried between steps and ``episode_start=[True]`` on the first step. Every
+step's ``info`` is recorded (:class:`Trajectory`, SI units).
+
+Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
+
+* ``rms_w_mm``, ``peak_w_mm``: RMS and peak |w| over the episode [mm].
+* ``settling_s``: the time just after the last sample with |w| above the band
+  ``settle_fraction`` (5 %) of the task's vibration scale l/15 (the reward's w_scale:
+  1 mm on the paper rod, whose open loop peaks near 20 mm); 0 if |w| never leaves it, the
+  episode length if it is outside the band at the end (not settled).
+* ``speed_err_pct``: RMS of theta_dot - omega_ref as a percentage of omega_ref (zero on
+  the constant-speed task, where the speed is imposed).
+* ``energy_torque``, ``energy_voltage``: integral of tau^2 dt [N^2 m^2 s] and of V^2 dt
+  [V^2 s] over the applied inputs (on the constant-speed task tau is the torque the
+  drive needed to impose the speed).
+* ``saturation``: fraction of steps at which an actuated channel was saturated: the env
+  clipped the action (``info["saturated"]``) or the policy's action lay on the bound of
+  the action space (a policy that clips its own output, as the baselines and SB3 do,
+  hands the env an action on the bound, which the env does not count).
+* ``over_limit``: fraction of steps at which an applied input exceeded the real actuator
+  limit (torque_limit, voltage_limit): with ideal actuators, how often the policy needed
+  more than the real hardware has; always 0 with the real limits.
+* ``chattering``: mean |u_k - u_(k-1)| per step divided by the actuator limit, the larger
+  over the actuated channels (the voltage alone at constant speed); 2.0 would be
+  bang-bang from limit to limit at every step.
+* ``return``: the episode return; ``failed``: 1 if the episode terminated (failure or
+  divergence) before its time limit.
+
+Aggregates: mean and the half-width of the 95 % confidence interval of the mean from the
+t-distribution with n - 1 degrees of freedom (NaN for a single episode).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+DEFAULT_SEED_START = 1000
+
+METRICS: dict[str, tuple[str, str]] = {
+    "rms_w_mm": ("mm", "RMS mid-span deflection"),
+    "peak_w_mm": ("mm", "peak |mid-span deflection|"),
+    "settling_s": ("s", "settling time (band 5 % of l/15)"),
+    "speed_err_pct": ("%", "RMS crank-speed error / omega_ref"),
+    "energy_torque": ("N^2 m^2 s", "integral of tau^2 dt"),
+    "energy_voltage": ("V^2 s", "integral of V^2 dt"),
+    "saturation": ("1", "fraction of steps saturated"),
+    "over_limit": ("1", "fraction of steps beyond the real limits"),
+    "chattering": ("1", "mean |du| per step / limit"),
+    "return": ("1", "episode return"),
+    "failed": ("1", "terminated early (failure/divergence)"),
+}
+
+
+def default_seeds(n_episodes: int, start: int = DEFAULT_SEED_START) -> list[int]:
+    """The fixed seed list ``start, start + 1, ..., start + n_episodes - 1``.
+
+    >>> default_seeds(3)
+    [1000, 1001, 1002]
+    """
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be a positive integer, got {n_episodes!r}")
+    return list(range(int(start), int(start) + int(n_episodes)))
+
+
+@dataclass
+class Trajectory:
+    """One episode, sampled after every control step (SI units, arrays over steps)."""
+
+    seed: int
+    t: np.ndarray
+    theta: np.ndarray
+    theta_dot: np.ndarray
+    q: np.ndarray
+    q_dot: np.ndarray
+    w_mid: np.ndarray
+    torque: np.ndarray
+    voltage: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    reward_terms: dict[str, np.ndarray]
+    saturated: np.ndarray
+    omega_ref: np.ndarray
+    terminated: bool
+    truncated: bool
+
+    @property
+    def length(self) -> int:
+        return int(self.t.shape[0])
+
+    def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        """Flat name -> array view (for ``np.savez``)."""
+        out = {f"{prefix}{k}": np.asarray(getattr(self, k)) for k in
+               ("t", "theta", "theta_dot", "q", "q_dot", "w_mid", "torque", "voltage", "action",
+                "reward", "saturated", "omega_ref")}
+        out.update({f"{prefix}reward_{k}": v for k, v in self.reward_terms.items()})
+        return out
+
+
+@dataclass
+class Evaluation:
+    """Result of :func:`evaluate`: the trajectories, their metrics and the protocol used."""
+
+    name: str
+    env_id: str
+    env_kwargs: dict
+    seeds: list[int]
+    trajectories: list[Trajectory]
+    metrics: list[dict[str, float]]
+    config: dict = field(default_factory=dict)
+
+    @property
+    def ideal(self) -> bool:
+        return bool(self.config.get("ideal_actuators", self.env_kwargs.get("ideal_actuators", False)))
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Metric -> {"mean", "ci95", "std", "n"} over the episodes."""
+        return {k: aggregate([m[k] for m in self.metrics]) for k in METRICS}
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "env_id": self.env_id, "env_kwargs": self.env_kwargs,
+                "config": self.config, "seeds": self.seeds, "summary": self.summary(),
+                "episodes": [{"seed": s, **m} for s, m in zip(self.seeds, self.metrics)],
+                "metric_units": {k: u for k, (u, _d) in METRICS.items()}}
+
+
+def aggregate(values: Sequence[float]) -> dict[str, float]:
+    """Mean, sample std and 95 % CI half-width (t-distribution) of finite values.
+
+    >>> out = aggregate([1.0, 2.0, 3.0])
+    >>> out["mean"], out["std"], round(out["ci95"], 4)
+    (2.0, 1.0, 2.4841)
+    """
+    x = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    n = int(x.size)
+    if n == 0:
+        return {"mean": math.nan, "ci95": math.nan, "std": math.nan, "n": 0}
+    mean = float(x.mean())
+    if n == 1:
+        return {"mean": mean, "ci95": math.nan, "std": math.nan, "n": 1}
+    from scipy.stats import t as student_t
+
+    std = float(x.std(ddof=1))
+    return {"mean": mean, "ci95": float(student_t.ppf(0.975, n - 1) * std / math.sqrt(n)), "std": std, "n": n}
+
+
+# ----- rollouts ----------------------------------------------------------------------------
+def evaluate(policy, env_id: str, env_kwargs: Mapping[str, Any] | None = None, *,
+             seeds: Iterable[int] | None = None, n_episodes: int = 10, deterministic: bool = True,
+             name: str | None = None, progress: bool = False, settle_fraction: float = 0.05) -> Evaluation:
+    """Roll ``policy`` out on ``env_id`` for every seed; returns an :class:`Evaluation`.
+
+    ``seeds`` defaults to :func:`default_seeds` (``n_episodes`` of them)."""
+    import gymnasium as gym
+
+    import slidercrank_env  # noqa: F401  (registers the ids)
+
+    if not callable(getattr(policy, "predict", None)):
+        raise ValueError(f"policy must have a predict(observation, state, episode_start, deterministic) "
+                         f"method, got {type(policy).__name__}")
+    seeds = default_seeds(n_episodes) if seeds is None else [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    if not 0 < settle_fraction < 1:
+        raise ValueError(f"settle_fraction must lie in (0, 1), got {settle_fraction!r}")
+    kwargs = dict(env_kwargs or {})
+    name = name or getattr(policy, "name", type(policy).__name__)
+    env = gym.make(env_id, **kwargs)
+    try:
+        scale = MetricScale.of(env, settle_fraction)
+        iterator = seeds
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(seeds, desc=name, unit="ep", leave=False)
+        trajectories = [rollout(policy, env, seed, deterministic) for seed in iterator]
+        config = dict(getattr(env.unwrapped, "config", {}))
+    finally:
+        env.close()
+    metrics = [episode_metrics(tr, scale) for tr in trajectories]
+    return Evaluation(name=name, env_id=env_id, env_kwargs=kwargs, seeds=seeds, trajectories=trajectories,
+                      metrics=metrics, config=_jsonable(config))
+
+
+def rollout(policy, env, seed: int, deterministic: bool = True) -> Trajectory:
+    """One episode from ``env.reset(seed=seed)`` until terminated or truncated."""
+    obs, _info = env.reset(seed=int(seed))
+    state, start = None, np.ones(1, dtype=bool)
+    rows: list[dict] = []
+    rewards: list[float] = []
+    actions: list[np.ndarray] = []
+    shape = env.action_space.shape
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action, state = policy.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+        action = np.asarray(action, dtype=np.float32).reshape(shape)
+        obs, reward, terminated, truncated, info = env.step(action)
+        start = np.zeros(1, dtype=bool)
+        rows.append(info)
+        rewards.append(float(reward))
+        actions.append(action)
+    return _trajectory(seed, rows, rewards, actions, bool(terminated), bool(truncated))
+
+
+def _trajectory(seed, rows, rewards, actions, terminated, truncated) -> Trajectory:
+    def col(key, dtype=np.float64):
+        return np.asarray([r[key] for r in rows], dtype=dtype)
+
+    terms = sorted(rows[0].get("reward_terms", {}))
+    return Trajectory(
+        seed=int(seed), t=col("t"), theta=col("theta"), theta_dot=col("theta_dot"),
+        q=col("q").reshape(len(rows), -1), q_dot=col("q_dot").reshape(len(rows), -1), w_mid=col("w_mid"),
+        torque=col("torque"), voltage=col("voltage"), action=np.asarray(actions, dtype=np.float64),
+        reward=np.asarray(rewards), reward_terms={k: np.asarray([r["reward_terms"][k] for r in rows],
+                                                                dtype=np.float64) for k in terms},
+        saturated=col("saturated", bool), omega_ref=col("omega_ref"), terminated=terminated,
+        truncated=truncated)
+
+
+# ----- metrics -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MetricScale:
+    """The env constants the metrics need: control period, limits, action bound, band."""
+
+    dt: float
+    torque_limit: float
+    voltage_limit: float
+    action_bound: np.ndarray
+    prescribed: bool
+    settle_band: float
+
+    @classmethod
+    def of(cls, env, settle_fraction: float = 0.05) -> "MetricScale":
+        from slidercrank_env.envs.config import W_SCALE_PER_LENGTH
+
+        u = env.unwrapped
+        p = u.params
+        return cls(dt=float(u.dt), torque_limit=p.torque_limit, voltage_limit=p.voltage_limit,
+                   action_bound=np.asarray(env.action_space.high, dtype=np.float64).reshape(-1),
+                   prescribed=bool(u.layout.prescribed), settle_band=settle_fraction * W_SCALE_PER_LENGTH * p.l)
+
+
+def settling_time(t: np.ndarray, w: np.ndarray, band: float) -> float:
+    """Time just after the last sample with |w| > band (0 if none; the last t plus one
+    step if the last sample is outside the band)."""
+    a = np.abs(np.asarray(w, dtype=np.float64))
+    above = np.flatnonzero(a > band)
+    if above.size == 0:
+        return 0.0
+    k = int(above[-1])
+    if k + 1 < t.size:
+        return float(t[k + 1])
+    return float(t[k] + (t[1] - t[0] if t.size > 1 else t[k]))
+
+
+def chattering_index(u: np.ndarray, limit: float) -> float:
+    """Mean |u_k - u_(k-1)| over the episode divided by the actuator limit."""
+    u = np.asarray(u, dtype=np.float64)
+    return float(np.mean(np.abs(np.diff(u))) / limit) if u.size > 1 else 0.0
+
+
+def episode_metrics(tr: Trajectory, scale: MetricScale) -> dict[str, float]:
+    """The :data:`METRICS` of one trajectory (see the module docstring for definitions)."""
+    w_mm = tr.w_mid * 1e3
+    on_bound = np.any(np.abs(tr.action) >= scale.action_bound * (1 - 1e-6), axis=1)
+    over = np.abs(tr.voltage) > scale.voltage_limit * (1 + 1e-9)
+    chatter = chattering_index(tr.voltage, scale.voltage_limit)
+    if not scale.prescribed:
+        over |= np.abs(tr.torque) > scale.torque_limit * (1 + 1e-9)
+        chatter = max(chatter, chattering_index(tr.torque, scale.torque_limit))
+    speed_err = tr.theta_dot - tr.omega_ref
+    return {
+        "rms_w_mm": float(np.sqrt(np.mean(w_mm**2))),
+        "peak_w_mm": float(np.max(np.abs(w_mm))),
+        "settling_s": settling_time(tr.t, tr.w_mid, scale.settle_band),
+        "speed_err_pct": float(100 * np.sqrt(np.mean(speed_err**2)) / np.mean(np.abs(tr.omega_ref))),
+        "energy_torque": float(np.sum(tr.torque**2) * scale.dt),
+        "energy_voltage": float(np.sum(tr.voltage**2) * scale.dt),
+        "saturation": float(np.mean(tr.saturated | on_bound)),
+        "over_limit": float(np.mean(over)),
+        "chattering": chatter,
+        "return": float(np.sum(tr.reward)),
+        "failed": float(tr.terminated),
+    }
+
+
+# ----- output ------------------------------------------------------------------------------
+TABLE_METRICS = ("rms_w_mm", "peak_w_mm", "settling_s", "speed_err_pct", "energy_torque", "energy_voltage",
+                 "saturation", "over_limit", "chattering", "return", "failed")
+
+
+def _fmt(mean: float, ci: float) -> str:
+    if not np.isfinite(mean):
+        return "n/a"
+    digits = 3 if abs(mean) < 10 else (2 if abs(mean) < 1000 else 0)
+    if abs(mean) >= 1e5:
+        return f"{mean:.3g}" + (f" ± {ci:.2g}" if np.isfinite(ci) else "")
+    return f"{mean:.{digits}f}" + (f" ± {ci:.{digits}f}" if np.isfinite(ci) else "")
+
+
+def summary_rows(evaluations: Sequence[Evaluation], metrics: Sequence[str] = TABLE_METRICS) -> list[dict]:
+    """One flat row per evaluation: policy, env, actuators, episodes, metric means and CIs."""
+    rows = []
+    for ev in evaluations:
+        s = ev.summary()
+        row: dict[str, Any] = {"policy": ev.name, "env": ev.env_id, "actuators": "ideal" if ev.ideal else "real",
+                               "episodes": len(ev.seeds)}
+        for k in metrics:
+            row[k] = s[k]["mean"]
+            row[f"{k}_ci95"] = s[k]["ci95"]
+        rows.append(row)
+    return rows
+
+
+def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = TABLE_METRICS) -> str:
+    """Markdown table of mean ± 95 % CI per metric, one row per evaluation."""
+    head = ["policy", "env", "actuators"] + [f"{k} [{METRICS[k][0]}]" for k in metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in summary_rows(evaluations, metrics):
+        cells = [row["policy"], row["env"], row["actuators"]] + [_fmt(row[k], row[f"{k}_ci95"]) for k in metrics]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def text_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = TABLE_METRICS) -> str:
+    """Fixed-width table for the terminal."""
+    head = ["policy", "env", "act"] + list(metrics)
+    body = [[r["policy"], r["env"], r["actuators"]] + [_fmt(r[k], r[f"{k}_ci95"]) for k in metrics]
+            for r in summary_rows(evaluations, metrics)]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join([fmt.format(*head), fmt.format(*("-" * w for w in widths))] + [fmt.format(*r) for r in body])
+
+
+def write_csv(evaluations: Sequence[Evaluation], path: str | Path, per_episode: bool = False) -> Path:
+    """Summary rows (or one row per episode) as CSV."""
+    path = Path(path)
+    if per_episode:
+        rows = [{"policy": ev.name, "env": ev.env_id, "actuators": "ideal" if ev.ideal else "real", "seed": s, **m}
+                for ev in evaluations for s, m in zip(ev.seeds, ev.metrics)]
+    else:
+        rows = summary_rows(evaluations, tuple(METRICS))
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def write_json(evaluations: Sequence[Evaluation], path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
+    path = Path(path)
+    data = {**dict(extra or {}), "evaluations": [ev.to_dict() for ev in evaluations]}
+    path.write_text(json.dumps(_jsonable(data), indent=2))
+    return path
+
+
+def save_trajectories(evaluations: Sequence[Evaluation], path: str | Path) -> Path:
+    """Every trajectory as arrays in one ``.npz`` (keys ``<eval index>/<seed>/<name>``)."""
+    arrays = {}
+    for i, ev in enumerate(evaluations):
+        for tr in ev.trajectories:
+            arrays.update(tr.arrays(prefix=f"{i}/{tr.seed}/"))
+    np.savez_compressed(path, **arrays)
+    return Path(path)
+
+
+def _jsonable(obj):
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return None if not math.isfinite(float(obj)) else float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    return obj
+
+
+# ----- figures -----------------------------------------------------------------------------
+def _label(ev: Evaluation) -> str:
+    return f"{ev.name} ({'ideal' if ev.ideal else 'real'})"
+
+
+def plot_time_histories(evaluations: Sequence[Evaluation], path: str | Path, episode: int = 0,
+                        title: str | None = None) -> Path:
+    """w(l/2), theta_dot, V and tau over time for one episode of each evaluation."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    for ev in evaluations:
+        tr = ev.trajectories[min(episode, len(ev.trajectories) - 1)]
+        line, = axes[0].plot(tr.t, tr.w_mid * 1e3, lw=1.1, label=_label(ev))
+        axes[1].plot(tr.t, tr.theta_dot, lw=1.1, color=line.get_color())
+        axes[2].step(tr.t, tr.voltage, where="pre", lw=0.9, color=line.get_color())
+        axes[3].step(tr.t, tr.torque, where="pre", lw=0.9, color=line.get_color())
+    if evaluations:
+        tr0 = evaluations[0].trajectories[min(episode, len(evaluations[0].trajectories) - 1)]
+        axes[1].plot(tr0.t, tr0.omega_ref, "k--", lw=0.8, label="omega_ref")
+        axes[1].legend(loc="best", fontsize=8)
+    for ax, lab in zip(axes, ["w(l/2) [mm]", "crank speed [rad/s]", "voltage V [V]", "torque tau [N m]"]):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    fig.suptitle(title or f"time histories, seed {evaluations[0].seeds[min(episode, len(evaluations[0].seeds) - 1)]}"
+                 if evaluations else "time histories")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_phase_plane(evaluations: Sequence[Evaluation], path: str | Path, episode: int = 0) -> Path:
+    """Phase plane (q_1, q_1_dot) of one episode of each evaluation (paper Figs. 4, 11)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for ev in evaluations:
+        tr = ev.trajectories[min(episode, len(ev.trajectories) - 1)]
+        ax.plot(tr.q[:, 0] * 1e3, tr.q_dot[:, 0] * 1e3, lw=0.9, label=_label(ev))
+        ax.plot(tr.q[-1, 0] * 1e3, tr.q_dot[-1, 0] * 1e3, "o", ms=3, color=ax.lines[-1].get_color())
+    ax.set_xlabel("q_1 [mm]")
+    ax.set_ylabel("dq_1/dt [mm/s]")
+    ax.set_title("phase plane of q_1")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def _short_env(env_id: str) -> str:
+    name = env_id.split(":")[-1]
+    return {"SliderCrank-v0": "v0", "SliderCrankConstantSpeed-v0": "const. speed"}.get(name, name)
+
+
+def plot_metric_bars(evaluations: Sequence[Evaluation], path: str | Path,
+                     metrics: Sequence[str] = ("rms_w_mm", "speed_err_pct", "saturation", "chattering")) -> Path:
+    """Grouped bar chart, mean with 95 % CI whiskers: one group per (env, actuators), one
+    coloured bar per policy, one panel per metric."""
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple[str, str], list[Evaluation]] = {}
+    for ev in evaluations:
+        groups.setdefault((_short_env(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
+    names = list(dict.fromkeys(ev.name for ev in evaluations))
+    colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    width = 0.8 / max(len(evs) for evs in groups.values())
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.4), squeeze=False)
+    for ax, k in zip(axes[0], metrics):
+        for g, evs in enumerate(groups.values()):
+            for j, ev in enumerate(evs):
+                s = ev.summary()[k]
+                x = g - 0.4 + width * (j + 0.5)
+                ax.bar(x, s["mean"], width, yerr=np.nan_to_num(s["ci95"]), capsize=2, color=colors[ev.name],
+                       label=ev.name)
+        ax.set_xticks(range(len(groups)), [f"{e}\n{a}" for e, a in groups], fontsize=8)
+        ax.set_title(f"{METRICS[k][1]} [{METRICS[k][0]}]", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    handles = {h.get_label(): h for h in axes[0][0].containers}
+    fig.legend([handles[n] for n in names if n in handles], [n for n in names if n in handles],
+               loc="upper center", ncol=min(len(names), 8), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

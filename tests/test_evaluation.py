@@ -1,0 +1,219 @@
+"""The evaluation protocol: seeds, metrics against hand computations, CLI outputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import slidercrank_env  # noqa: F401
+from slidercrank_env import evaluation as E
+
+V0, CS = "SliderCrank-v0", "SliderCrankConstantSpeed-v0"
+SHORT = {"max_episode_steps": 60}
+
+
+class Constant:
+    """A policy that always returns the same action (any object with predict will do)."""
+
+    name = "constant"
+
+    def __init__(self, action):
+        self.action = np.asarray(action, dtype=np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return self.action.copy(), state
+
+
+def test_default_seeds_and_bad_counts():
+    assert E.default_seeds(3) == [1000, 1001, 1002]
+    assert E.default_seeds(2, start=7) == [7, 8]
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="n_episodes"):
+            E.default_seeds(bad)
+
+
+def test_aggregate_is_the_t_interval():
+    out = E.aggregate([1.0, 2.0, 3.0])
+    t_975_2dof = math.sqrt(2 * 0.95**2 / (1 - 0.95**2))  # 2 dof: F(t) = 1/2 + t / (2 sqrt(2 + t^2))
+    assert out["mean"] == 2.0 and out["std"] == 1.0 and out["n"] == 3
+    assert out["ci95"] == pytest.approx(t_975_2dof / math.sqrt(3), rel=1e-9)
+    one = E.aggregate([5.0, float("nan")])  # non-finite values are left out
+    assert one["mean"] == 5.0 and one["n"] == 1 and math.isnan(one["ci95"])
+    assert E.aggregate([])["n"] == 0
+
+
+def test_settling_time_and_chattering_index_by_hand():
+    t = np.arange(1, 501) * 0.01
+    w = 0.01 * np.exp(-t)  # crosses the 1 mm band at ln 10 s
+    ts = E.settling_time(t, w, band=1e-3)
+    assert math.log(10) < ts <= math.log(10) + 0.01 + 1e-12
+    assert E.settling_time(t, np.zeros_like(t), 1e-3) == 0.0
+    assert E.settling_time(t, 0.01 * np.sin(t), 1e-3) == pytest.approx(5.01)  # never settles
+    assert E.chattering_index(np.array([1.0, -1.0] * 50), 1.0) == 2.0  # limit to limit every step
+    assert E.chattering_index(np.full(10, 3.0), 1.0) == 0.0
+    assert E.chattering_index(np.arange(11.0), 5.0) == pytest.approx(0.2)
+
+
+def test_rollouts_are_seeded_and_metrics_match_the_trajectory():
+    pol = Constant([0.3])
+    a = E.evaluate(pol, CS, SHORT, seeds=[11, 12])
+    b = E.evaluate(pol, CS, SHORT, seeds=[11, 12])
+    c = E.evaluate(pol, CS, SHORT, seeds=[13])
+    for ta, tb in zip(a.trajectories, b.trajectories):
+        np.testing.assert_array_equal(ta.w_mid, tb.w_mid)
+    assert not np.array_equal(a.trajectories[0].w_mid, c.trajectories[0].w_mid)
+    assert a.metrics == b.metrics
+    tr, m = a.trajectories[0], a.metrics[0]
+    assert tr.length == 60 and tr.truncated and not tr.terminated
+    np.testing.assert_allclose(np.diff(tr.t), 0.01)
+    np.testing.assert_allclose(tr.voltage, 300.0)
+    assert m["rms_w_mm"] == pytest.approx(1e3 * np.sqrt(np.mean(tr.w_mid**2)))
+    assert m["peak_w_mm"] == pytest.approx(1e3 * np.max(np.abs(tr.w_mid)))
+    assert m["energy_voltage"] == pytest.approx(60 * 300.0**2 * 0.01)
+    assert m["return"] == pytest.approx(float(np.sum(tr.reward)))
+    assert m["chattering"] == 0.0 and m["saturation"] == 0.0 and m["speed_err_pct"] == 0.0
+    assert set(tr.reward_terms) == {"vibration", "tracking", "effort", "rate"}
+
+
+def test_saturation_counts_the_bound_and_the_real_limits():
+    on_bound = E.evaluate(Constant([0.0, 1.0]), V0, SHORT, seeds=[1])  # on the bound, not clipped
+    clipped = E.evaluate(Constant([0.0, 1.7]), V0, SHORT, seeds=[1])  # clipped by the env
+    assert on_bound.metrics[0]["saturation"] == 1.0 and clipped.metrics[0]["saturation"] == 1.0
+    assert not on_bound.trajectories[0].saturated.any() and clipped.trajectories[0].saturated.all()
+    ideal = E.evaluate(Constant([0.0, 1.7]), V0, {**SHORT, "ideal_actuators": True}, seeds=[1])
+    assert ideal.metrics[0]["saturation"] == 0.0 and ideal.metrics[0]["over_limit"] == 1.0
+    assert on_bound.metrics[0]["over_limit"] == 0.0
+    assert ideal.ideal and not on_bound.ideal
+
+
+def test_a_failed_episode_is_recorded():
+    ev = E.evaluate(Constant([200.0]), CS, {"ideal_actuators": True}, seeds=[3])
+    tr = ev.trajectories[0]
+    assert tr.terminated and tr.length < 500 and ev.metrics[0]["failed"] == 1.0
+    assert np.max(np.abs(tr.w_mid)) > 0.03
+
+
+def test_baselines_and_sb3_models_through_the_same_evaluator():
+    import baselines
+    from stable_baselines3 import PPO
+
+    from agents.policy import NormalizedPolicy
+
+    fl = E.evaluate(baselines.make("fl", V0), V0, SHORT, seeds=[1000])
+    assert fl.name == "fl" and fl.trajectories[0].action.shape == (60, 2)
+    env = gym.make(CS)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, seed=0, device="cpu")
+    raw = E.evaluate(model, CS, SHORT, seeds=[1000], name="ppo")
+    size = env.observation_space.shape[0]
+    wrapped = NormalizedPolicy(model, np.zeros(size, np.float32), np.ones(size, np.float32), 10.0, 0.0,
+                               {"env_id": CS, "algo": "ppo"})
+    same = E.evaluate(wrapped, CS, SHORT, seeds=[1000], name="ppo")
+    np.testing.assert_array_equal(raw.trajectories[0].action, same.trajectories[0].action)
+    shifted = NormalizedPolicy(model, np.full(size, 0.5, np.float32), np.ones(size, np.float32), 10.0, 0.0,
+                               {"env_id": CS, "algo": "ppo"})
+    moved = E.evaluate(shifted, CS, SHORT, seeds=[1000], name="ppo")
+    assert not np.array_equal(raw.trajectories[0].action, moved.trajectories[0].action)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="policy"):
+        E.evaluate(object(), CS)
+    with pytest.raises(ValueError, match="seeds"):
+        E.evaluate(Constant([0.0]), CS, seeds=[])
+    with pytest.raises(ValueError, match="settle_fraction"):
+        E.evaluate(Constant([0.0]), CS, seeds=[1], settle_fraction=2.0)
+
+
+def test_tables_files_and_figures(tmp_path):
+    a = E.evaluate(Constant([0.0]), CS, SHORT, seeds=[1, 2], name="zero")
+    b = E.evaluate(Constant([0.2]), CS, SHORT, seeds=[1, 2], name="push")
+    md = E.markdown_table([a, b])
+    assert md.count("\n") == 3 and "| zero |" in md and "rms_w_mm [mm]" in md
+    rows = list(csv.DictReader(open(E.write_csv([a, b], tmp_path / "s.csv"))))
+    assert [r["policy"] for r in rows] == ["zero", "push"]
+    assert float(rows[0]["rms_w_mm"]) == pytest.approx(a.summary()["rms_w_mm"]["mean"])
+    per = list(csv.DictReader(open(E.write_csv([a, b], tmp_path / "e.csv", per_episode=True))))
+    assert len(per) == 4 and per[1]["seed"] == "2"
+    data = json.loads(E.write_json([a], tmp_path / "a.json", extra={"command": "x"}).read_text())
+    assert data["command"] == "x" and data["evaluations"][0]["seeds"] == [1, 2]
+    npz = np.load(E.save_trajectories([a], tmp_path / "t.npz"))
+    np.testing.assert_array_equal(npz["0/1/w_mid"], a.trajectories[0].w_mid)
+    for fn in (E.plot_time_histories, E.plot_phase_plane, E.plot_metric_bars):
+        path = fn([a, b], tmp_path / f"{fn.__name__}.png")
+        assert path.stat().st_size > 10_000
+
+
+def test_cli_evaluate_and_compare(tmp_path, capsys):
+    from agents import compare, evaluate
+
+    out = tmp_path / "ev"
+    assert evaluate.main(["--policy", "smc-eq", "--episodes", "2", "--ideal-actuators", "--out", str(out),
+                          "--no-progress", "--env-kwargs", '{"omega_ref": 0.3}']) == 0
+    assert "smc-eq" in capsys.readouterr().out
+    for name in ("summary.csv", "episodes.csv", "evaluation.json", "trajectories.npz", "time_histories.png",
+                 "phase_plane.png"):
+        assert (out / name).is_file(), name
+    meta = json.loads((out / "evaluation.json").read_text())
+    assert meta["evaluations"][0]["env_id"] == CS and meta["evaluations"][0]["config"]["omega_ref"] == 0.3
+    out2 = tmp_path / "cmp"
+    assert compare.main(["--policies", "open-loop", "pi-dvf", "--envs", CS, "--actuators", "real",
+                         "--episodes", "1", "--out", str(out2), "--no-progress"]) == 0
+    rows = list(csv.DictReader(open(out2 / "comparison.csv")))
+    assert [r["policy"] for r in rows] == ["open-loop", "pi-dvf"]
+    assert "| pi-dvf |" in (out2 / "comparison.md").read_text()
+    assert (out2 / "comparison_bars.png").is_file()
+    assert (out2 / f"time_histories_{CS}_real.png").is_file()
+    with pytest.raises(ValueError, match="policies"):
+        compare.plan(["smc-sign"], [V0], ["real"], {})
+    with pytest.raises(ValueError, match="policy"):
+        evaluate.load_policy("lqr")
+    assert evaluate.main(["--policy", "lqr", "--episodes", "1", "--no-progress"]) == 2
+    assert "error: policy must be one of" in capsys.readouterr().err
+
+
+def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from agents import compare, evaluate
+
+    folder = tmp_path / "ppo-cs"
+    folder.mkdir()
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make(CS)]))
+    PPO("MlpPolicy", venv, n_steps=64, batch_size=32, seed=0, device="cpu").save(folder / "model.zip")
+    venv.save(str(folder / "vecnormalize.pkl"))
+    (folder / "meta.json").write_text(json.dumps({"env_id": f"slidercrank_env:{CS}", "algo": "ppo",
+                                                  "env_kwargs": {"max_episode_steps": 40}}))
+    out = tmp_path / "cmp"
+    assert compare.main(["--policies", "open-loop", str(folder / "model.zip"), "--envs", CS, "--actuators", "real",
+                         "--episodes", "1", "--out", str(out), "--no-progress"]) == 0
+    rows = list(csv.DictReader(open(out / "comparison.csv")))
+    assert [(r["policy"], r["env"]) for r in rows] == [("open-loop", CS), ("ppo-cs", CS)]
+    assert evaluate.main(["--policy", str(folder), "--episodes", "1", "--out", str(tmp_path / "ev"),
+                          "--no-progress"]) == 0
+    assert json.loads((tmp_path / "ev" / "evaluation.json").read_text())["evaluations"][0]["env_id"] == CS
+
+
+def test_default_compare_plan_covers_every_applicable_baseline():
+    import baselines
+    from agents import compare
+
+    jobs = compare.plan(None, [V0, CS], ["real", "ideal"], {})
+    baseline_jobs = [(s, e, kw["ideal_actuators"]) for s, e, kw in jobs if kw is not None]
+    expected = [(n, e, ideal) for e in (V0, CS) for ideal in (False, True) for n in baselines.applicable(e)]
+    assert sorted(baseline_jobs) == sorted(expected)
+
+
+def test_imports_stay_light():
+    code = ("import sys, slidercrank_env.evaluation, agents.evaluate, agents.compare; "
+            "heavy = [m for m in ('torch', 'stable_baselines3', 'matplotlib', 'baselines') if m in sys.modules]; "
+            "print(heavy); sys.exit(bool(heavy))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
