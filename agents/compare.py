@@ -77,7 +77,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help=f"env ids (default: {' '.join(ENV_IDS)})")
     parser.add_argument("--actuators", choices=("real", "ideal", "both"), default="both",
                         help="real limits, the paper's ideal actuators, or both (default both)")
-    parser.add_argument("--out", type=Path, default=Path("results") / "compare", help="output folder")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     add_protocol_args(parser)
 
 
