@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings.quick_settings() if args.quick else Settings.full()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cl_ok, cl_reason = (False, "skipped (--no-closed-loop)") if args.no_closed_loop else closed_loop.available()
+    cl_ok, cl_reason = (False, "skipped (--no-closed-loop)") if args.no_closed_loop else (True, "")
     total = len(open_loop.CASES) + constant_speed.n_tasks(settings) + (len(closed_loop.RUNS) if cl_ok else 0) + 1
     timings: dict[str, float] = {}
     t_start = time.perf_counter()

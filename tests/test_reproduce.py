@@ -171,9 +171,6 @@ def test_every_claim_returns_a_complete_check(speed_result, free_result):
 
 # ----- closed loop (Figs. 10-13) ------------------------------------------------------
 def test_sliding_mode_chatters_and_equivalent_control_fixes_it():
-    ok, reason = closed_loop.available()
-    if not ok:
-        pytest.fail(f"controllers/environments not importable: {reason}")
     res = closed_loop.ClosedLoopResult(QUICK, {n: closed_loop.rollout(n, QUICK)
                                                 for n in ("smc_sign", "smc_eq", "open_cs")})
     assert closed_loop.claim_smc_chatters(res).holds

@@ -137,7 +137,7 @@ def _episode(name, env, ctrl, kw, steps, late, switch_on, options, seed) -> Trac
             start = False
             demand = np.asarray(ctrl.last_demand, dtype=np.float64).reshape(-1)[:2]
             clipped = bool(np.any(ctrl.last_saturated))
-            reached = bool(ctrl.slot(state, "reached")) if "reached" in ctrl._ix else False
+            reached = bool(ctrl.slot(state, "reached")) if "reached" in ctrl.state_names else False
         obs, _r, terminated, truncated, info = env.step(action)
         s = info["q_dot"][0] + lam * info["q"][0] if lam is not None else np.nan
         _record(rec, info, info["torque"], info["voltage"], bool(info["saturated"]) or clipped, demand, s, reached)
@@ -167,21 +167,6 @@ def _record(rec, info, torque, voltage, saturated, demand, s, reached):
     rec["demand"].append(demand)
     rec["surface"].append(float(s))
     rec["reached"].append(bool(reached))
-
-
-def available() -> tuple[bool, str]:
-    """Whether the environments and the controllers import (they are separate work)."""
-    try:
-        import gymnasium as gym
-
-        import slidercrank_env  # noqa: F401  (registers the ids)
-        from baselines import FeedbackLinearization, SlidingMode  # noqa: F401
-
-        for env_id in (V0, CONSTANT_SPEED):
-            gym.spec(env_id.split(":", 1)[-1])
-    except Exception as exc:  # the report says why the closed-loop part did not run
-        return False, f"{type(exc).__name__}: {exc}"
-    return True, ""
 
 
 def compute(settings: Settings, progress=None) -> ClosedLoopResult:

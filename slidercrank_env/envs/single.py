@@ -8,12 +8,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..physics import SliderCrankModel, SliderCrankParams
+from ..physics import SliderCrankParams
 from .actions import action_bound
+from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, O_TORQUE, \
     O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, step_kernel
-from .observation import ObservationLayout
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 RENDER_MODES = ("human", "rgb_array")
@@ -25,7 +25,7 @@ def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None
     return render_mode
 
 
-class _SliderCrankBase(gym.Env):
+class _SliderCrankBase(CoreAttributes, gym.Env):
     """Shared implementation; the subclasses' docstrings are the specifications."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 100}
@@ -70,38 +70,9 @@ class _SliderCrankBase(gym.Env):
 
     # ----- contract attributes -----------------------------------------------------
     @property
-    def params(self) -> SliderCrankParams:
-        """Nominal physical parameters (before per-episode randomization)."""
-        return self._core.params
-
-    @property
     def episode_params(self) -> SliderCrankParams:
         """Physical parameters of the current episode (differ from ``params`` only with ``randomize``)."""
         return self._core.episode_params(0)
-
-    @property
-    def model(self) -> SliderCrankModel:
-        return self._core.model
-
-    @property
-    def layout(self) -> ObservationLayout:
-        return self._core.layout
-
-    @property
-    def dt(self) -> float:
-        """Control period [s]."""
-        return self._core.dt
-
-    @property
-    def n_substeps(self) -> int:
-        """RK4 sub-steps per control period."""
-        return self._core.n_sub
-
-    @property
-    def config(self) -> dict:
-        """The resolved, JSON-able keyword arguments (``gym.make(id, **env.unwrapped.config)``
-        rebuilds the task)."""
-        return self._core.config
 
     @property
     def omega_ref(self) -> float:
@@ -281,8 +252,9 @@ class SliderCrankEnv(_SliderCrankBase):
     - ``params``: dict for ``SliderCrankParams.from_dict``: ``{"preset": "paper" |
       "steel_strip", "n_modes": n, "axial_load": bool, "torque_limit": ..., "voltage_limit":
       ..., <any field>: value}`` (default: the paper preset, one mode). Note: the
-      "steel_strip" rod with ``axial_load`` buckles from the slider's inertia above about
-      0.14 ω1 (MODEL.md §5), so at the default speed it fails at once.
+      "steel_strip" rod with ``axial_load`` is amplified by the slider's inertia load from
+      about 0.14 ω1 and buckles dynamically above about 0.18 ω1 (docs/model.md), so at the
+      default speed it fails at once.
     - ``omega_ref`` (0.4): reference speed in units of ω1; ``omega_ref_range`` ([lo, hi] in
       ω1 or None): draw it uniformly per episode.
     - ``ideal_actuators`` (False): unlimited actuators (action box ±1000).

@@ -9,18 +9,18 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..physics import SliderCrankModel, SliderCrankParams
+from ..physics import SliderCrankParams
 from .actions import action_bound
+from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, B_TRUNC, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, \
     O_TORQUE, O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore
-from .observation import ObservationLayout
 from .single import check_render_mode
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 
-class _SliderCrankVectorBase(VectorEnv):
+class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
     """Shared implementation of the vector envs; see the subclasses."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100, "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -51,31 +51,6 @@ class _SliderCrankVectorBase(VectorEnv):
         self._started = False
 
     # ----- contract attributes -----------------------------------------------------
-    @property
-    def params(self) -> SliderCrankParams:
-        """Nominal physical parameters (before per-episode randomization)."""
-        return self._core.params
-
-    @property
-    def model(self) -> SliderCrankModel:
-        return self._core.model
-
-    @property
-    def layout(self) -> ObservationLayout:
-        return self._core.layout
-
-    @property
-    def dt(self) -> float:
-        return self._core.dt
-
-    @property
-    def n_substeps(self) -> int:
-        return self._core.n_sub
-
-    @property
-    def config(self) -> dict:
-        return self._core.config
-
     @property
     def omega_ref(self) -> np.ndarray:
         """Reference / prescribed crank speed of each env's episode [rad/s], shape (num_envs,)."""
