@@ -34,7 +34,7 @@ from ..physics import SliderCrankModel, SliderCrankParams
 from ..physics import kernels as K
 from ..physics.model import pack
 from . import actions, observation, starting
-from .actions import action_bound, clip_action
+from .actions import action_bound
 from .config import (EPISODE_SECONDS, MAX_ANGLE_PER_SUBSTEP, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH,
                      layout_of, nominal_params, speed_range, substeps_for)
 from .observation import OBS_LIMIT, encode_columns
@@ -72,36 +72,44 @@ def _dependency_stamp() -> int:
 
 
 @njit(**INLINE)
-def _command(W, Bo, C, action, b, base):
-    """Clip the action of env b, pass it through the delay line, set torque and voltage
-    inputs, and write the effort and rate terms (computed on the clipped command)."""
+def _command(W, Bo, C, action, b0, b1, base):
+    """Clip the actions of the envs b0 <= b < b1, pass them through the delay line, set
+    torque and voltage inputs, and write the effort and rate terms (computed on the
+    clipped command). One pass per action channel with a branch-free body, so that the
+    loops over the envs vectorize (the per-env sums keep the channel order)."""
     n_act = int(C[C_NACT])
     bound = C[C_BOUND]
     mem = base + N_OUT
     delay = int(C[C_DELAY])
     ring = mem + M_PREV + n_act + int(C[C_POS]) * n_act
-    saturated = False
-    effort = 0.0
-    rate = 0.0
-    W[mem + M_TAU, b] = 0.0
+    for b in range(b0, b1):
+        W[mem + M_TAU, b] = 0.0
+        W[base + O_EFFORT, b] = 0.0
+        W[base + O_RATE, b] = 0.0
+        Bo[B_SAT, b] = False
     for j in range(n_act):
-        a, clipped = clip_action(action[b * n_act + j], bound)
-        saturated = saturated or clipped
-        d = 0.5 * (a - W[mem + M_PREV + j, b])
-        effort += a * a
-        rate += d * d
-        W[mem + M_PREV + j, b] = a
-        applied = a
+        last = j == n_act - 1
+        out = base + O_VOLTAGE if last else mem + M_TAU
+        lim = mem + (M_VLIM if last else M_TLIM)
+        for b in range(b0, b1):
+            x = action[b * n_act + j]
+            a = min(max(x, -bound), bound)  # finite x (checked): the same as clip_action
+            Bo[B_SAT, b] = Bo[B_SAT, b] | (x > bound) | (x < -bound)
+            d = 0.5 * (a - W[mem + M_PREV + j, b])
+            W[base + O_EFFORT, b] += a * a
+            W[base + O_RATE, b] += d * d
+            W[mem + M_PREV + j, b] = a
         if delay > 0:
-            applied = W[ring + j, b]
-            W[ring + j, b] = a
-        if j == n_act - 1:
-            W[base + O_VOLTAGE, b] = applied * W[mem + M_VLIM, b]
+            for b in range(b0, b1):
+                applied = W[ring + j, b]
+                W[ring + j, b] = W[mem + M_PREV + j, b]
+                W[out, b] = applied * W[lim, b]
         else:
-            W[mem + M_TAU, b] = applied * W[mem + M_TLIM, b]
-    W[base + O_EFFORT, b] = effort / n_act
-    W[base + O_RATE, b] = rate / n_act
-    Bo[B_SAT, b] = saturated
+            for b in range(b0, b1):
+                W[out, b] = W[mem + M_PREV + j, b] * W[lim, b]
+    for b in range(b0, b1):
+        W[base + O_EFFORT, b] /= n_act
+        W[base + O_RATE, b] /= n_act
 
 
 @njit(**INLINE)
@@ -134,11 +142,12 @@ def _midspan(W, PM, b, n):
 
 
 @njit(**INLINE)
-def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols):
+def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
     """After the physics, for the envs b0 <= b < b1: step count and time, the failure and
     divergence checks, reward terms, reward and truncation. Writes the indices of the envs
     that did not diverge (whose observation is to be updated) into ``cols``; returns their
-    number. The configuration is read into locals once (W and C could alias)."""
+    number. Row by row over the envs (``nan_acc`` (>= b1 - b0,) is scratch), so that the
+    loops vectorize; the configuration is read into locals once (W and C could alias)."""
     N = n + 1
     dt, w_scale, w_fail = C[C_DT], C[C_WSCALE], C[C_WFAIL]
     max_speed, q_max, qd_max = C[C_MAX_SPEED], C[C_QMAX], C[C_QDMAX]
@@ -146,40 +155,69 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols):
     c_fail, k_pen, horizon = C[C_CFAIL], C[C_PENALTY_STEPS], C[C_HORIZON]
     tracking = C[C_PRESCRIBED] == 0.0
     r_steps = base + N_OUT + M_STEPS
-    m = 0
+    r_mid = base + O_WMID
     for b in range(b0, b1):
         steps = W[r_steps, b] + 1.0
         W[r_steps, b] = steps
         W[base + O_T, b] = steps * dt
-        nan_if_not_finite = 0.0
-        for i in range(2 * N):
-            nan_if_not_finite += 0.0 * W[i, b]
-        finite = nan_if_not_finite == 0.0
-        absurd = (not finite) | (abs(W[N, b]) > max_speed)
-        for i in range(n):
-            absurd |= (abs(W[1 + i, b]) > q_max) | (abs(W[N + 1 + i, b]) > qd_max)
-        w_mid = _midspan(W, PM, b, n)
+        nan_acc[b - b0] = 0.0
+        W[r_mid, b] = 0.0
+    for i in range(2 * N):  # 0 where the state is finite, NaN where not
+        for b in range(b0, b1):
+            nan_acc[b - b0] += 0.0 * W[i, b]
+    for b in range(b0, b1):
+        Bo[B_DIV, b] = (nan_acc[b - b0] != 0.0) | (abs(W[N, b]) > max_speed)
+    for i in range(n):
+        for b in range(b0, b1):
+            Bo[B_DIV, b] = Bo[B_DIV, b] | (abs(W[1 + i, b]) > q_max) | (abs(W[N + 1 + i, b]) > qd_max)
+    _midspans(W, PM, n, r_mid, b0, b1)
+    for b in range(b0, b1):
+        steps = W[r_steps, b]
+        w_mid = W[r_mid, b]
         vib = (w_mid / w_scale) ** 2
-        track = 0.0
-        if tracking:
-            om = W[base + O_OMREF, b]
-            track = abs(W[N, b] - om) / om
-        W[base + O_WMID, b] = w_mid
+        om = W[base + O_OMREF, b]
+        track = abs(W[N, b] - om) / om if tracking else 0.0
         W[base + O_VIB, b] = vib
         W[base + O_TRACK, b] = track
-        failure = finite & (abs(w_mid) > w_fail)
-        if absurd | failure:
-            W[base + O_REWARD, b] = -c_fail * max(k_pen - steps + 1.0, 1.0)
-        else:
-            W[base + O_REWARD, b] = -(w_v * vib + w_t * track + w_e * W[base + O_EFFORT, b]
-                                      + w_r * W[base + O_RATE, b])
-        Bo[B_DIV, b] = absurd
+        absurd = Bo[B_DIV, b]
+        failure = (nan_acc[b - b0] == 0.0) & (abs(w_mid) > w_fail)
+        penalty = -c_fail * max(k_pen - steps + 1.0, 1.0)
+        cost = -(w_v * vib + w_t * track + w_e * W[base + O_EFFORT, b] + w_r * W[base + O_RATE, b])
+        W[base + O_REWARD, b] = penalty if absurd | failure else cost
         Bo[B_FAIL, b] = failure
         Bo[B_TERM, b] = absurd | failure
         Bo[B_TRUNC, b] = (horizon > 0.0) & (steps >= horizon)
+    m = 0
+    for b in range(b0, b1):
         cols[m] = b
-        m += 0 if absurd else 1
+        m += 0 if Bo[B_DIV, b] else 1
     return m
+
+
+@njit(**INLINE)
+def _midspans(W, PM, n, row, b0, b1):
+    """W[row, b] += midspan deflection of env b, b0 <= b < b1 (the row starts at 0): the
+    sum of :func:`_midspan`, in the same order, one mode at a time."""
+    per_env = PM.shape[0] > 1
+    for i in range(n):
+        if per_env:
+            for b in range(b0, b1):
+                W[row, b] += PM[b, i, K.PM_MID] * W[1 + i, b]
+        else:
+            c = PM[0, i, K.PM_MID]
+            for b in range(b0, b1):
+                W[row, b] += c * W[1 + i, b]
+
+
+@njit(**INLINE)
+def _advance_per_env(Y, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1):
+    """Physics of the envs b0 <= b < b1 that each have their own parameters (randomized):
+    one single-column RK4 per env, sharing one set of stage arrays instead of allocating
+    a set per env."""
+    work = K.scratch(Y.shape[0], 1)
+    for b in range(b0, b1):
+        K.rk4_run(Y[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b], PM[b],
+                  torque[b:b + 1], work)
 
 
 def _build_kernels(stamp: int):
@@ -203,19 +241,17 @@ def _build_kernels(stamp: int):
         prescribed = C[C_PRESCRIBED] != 0.0
         per_env = C[C_PER_ENV] != 0.0
         cols = np.empty(min(B, K.BLOCK), dtype=np.int64)
+        nan_acc = np.empty(min(B, K.BLOCK))
         ended = 0
         for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
             b1 = min(b0 + K.BLOCK, B)
-            for b in range(b0, b1):
-                _command(W, Bo, C, action, b, base)
+            _command(W, Bo, C, action, b0, b1, base)
             if per_env:
-                for b in range(b0, b1):
-                    K.rk4_steps(Y[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b], PM[b],
-                                torque[b:b + 1])
+                _advance_per_env(Y, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1)
             else:
                 K.rk4_steps(Y[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[0], PM[0],
                             torque[b0:b1])
-            m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols)
+            m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
             _observe(W, C, obs, cols[:m], base)
             for b in range(b0, b1):
                 ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]

@@ -264,6 +264,18 @@ def derivative(Y, cs, tau, volt, prescribed, ps, pm, T, M, h, F, acc, dY, dcs):
             dY[N + i, b] = acc[i, b]
 
 
+@njit(**INLINE)
+def scratch(W, nb_max):
+    """The stage arrays of :func:`rk4_run` for blocks of up to nb_max columns of states
+    with W = 2N rows. Separate allocations on purpose: carving them from one buffer
+    hides from LLVM that they do not overlap and halves the speed of the stage loops."""
+    N = W // 2
+    return (np.empty((W, nb_max)), np.empty((2, nb_max)), np.empty((W, nb_max)), np.empty((2, nb_max)),
+            np.empty((4, W, nb_max)), np.empty((4, 2, nb_max)), np.empty((T_SIZE, nb_max)),
+            np.empty((N, N, nb_max)), np.empty((N, nb_max)), np.empty((N, nb_max)), np.empty((N, nb_max)),
+            np.empty(nb_max))
+
+
 @njit(**JIT)
 def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
@@ -272,22 +284,19 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
     theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
     ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed."""
+    rk4_run(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out,
+            scratch(Y.shape[0], min(BLOCK, Y.shape[1])))
+
+
+@njit(**INLINE)
+def rk4_run(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
+    """:func:`rk4_steps` on caller-made ``work`` = :func:`scratch` (W, nb_max): lets a caller
+    that advances many single-column batches (one parameter set per env, the randomized
+    envs) allocate once per control step instead of once per env."""
     W, Btot = Y.shape
-    N = W // 2
     hs = dt / n_sub
-    nb_max = min(BLOCK, Btot)
-    y = np.empty((W, nb_max))
-    cs = np.empty((2, nb_max))
-    yt = np.empty((W, nb_max))
-    ct = np.empty((2, nb_max))
-    k = np.empty((4, W, nb_max))
-    kc = np.empty((4, 2, nb_max))
-    T = np.empty((T_SIZE, nb_max))
-    M = np.empty((N, N, nb_max))
-    h = np.empty((N, nb_max))
-    F = np.empty((N, nb_max))
-    acc = np.empty((N, nb_max))
-    tq = np.empty(nb_max)
+    y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
+    nb_max = min(BLOCK, Btot, y.shape[1])
     for b0 in range(0, Btot, nb_max):
         nb = min(nb_max, Btot - b0)
         yv, csv, ytv, ctv, Tv, Mv, hv, Fv, accv = (y[:, :nb], cs[:, :nb], yt[:, :nb], ct[:, :nb],
