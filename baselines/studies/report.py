@@ -8,7 +8,7 @@ figures, the settings and the corrections the model makes to the paper.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Iterable, NamedTuple, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 FIG_DPI = 120
 
@@ -24,11 +24,6 @@ class ClaimCheck(NamedTuple):
     """True when the model supports the claim"""
     figure: str | None
     """file name (in the output folder) of the figure that shows it"""
-
-
-class Section(NamedTuple):
-    title: str
-    checks: Sequence[Callable[..., ClaimCheck]]
 
 
 def save_figure(fig, out: Path, stem: str) -> str:

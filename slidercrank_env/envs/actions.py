@@ -3,14 +3,13 @@
 Real actuators (the default): actions are clipped to [-1, 1], so the torque and voltage
 saturate at their limits. Ideal actuators (``ideal_actuators=True``, the paper's
 unlimited actuators): the action box is [-1000, 1000] and nothing inside it is clipped.
-The environments' compiled step uses :func:`clip_action`; controllers call
+The environments' compiled step clips in place (``envs/core.py``); controllers call
 :func:`scale_action` / :func:`unscale_action`.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 #: Half-width of the action box with ideal (unlimited) actuators, in units of the limits.
 IDEAL_BOUND = 1e3
@@ -19,16 +18,6 @@ IDEAL_BOUND = 1e3
 def action_bound(ideal: bool) -> float:
     """Half-width of the action box: 1 (real actuators) or IDEAL_BOUND (ideal)."""
     return IDEAL_BOUND if ideal else 1.0
-
-
-@njit(cache=True, error_model="numpy", nogil=True, inline="always")
-def clip_action(a, bound):
-    """(a clipped to [-bound, bound], whether it was clipped)."""
-    if a > bound:
-        return bound, True
-    if a < -bound:
-        return -bound, True
-    return a, False
 
 
 def _finite(name, x) -> np.ndarray:

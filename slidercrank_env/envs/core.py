@@ -93,7 +93,7 @@ def _command(W, Bo, C, action, b0, b1, base):
         lim = mem + (M_VLIM if last else M_TLIM)
         for b in range(b0, b1):
             x = action[b * n_act + j]
-            a = min(max(x, -bound), bound)  # finite x (checked): the same as clip_action
+            a = min(max(x, -bound), bound)  # x is finite (checked before)
             Bo[B_SAT, b] = Bo[B_SAT, b] | (x > bound) | (x < -bound)
             d = 0.5 * (a - W[mem + M_PREV + j, b])
             W[base + O_EFFORT, b] += a * a
@@ -393,9 +393,6 @@ class BatchCore:
                                     or horizon < 1):
             raise ValueError(f"max_episode_steps must be a positive integer or None, got {horizon!r}")
         c[C_HORIZON] = 0.0 if horizon is None else float(horizon)
-
-    def set_horizon(self, horizon: int | None) -> None:
-        self._c_horizon(self.C, horizon)
 
     # ----- reset -----------------------------------------------------------------
     def reset(self, index: np.ndarray, rng: np.random.Generator) -> None:
