@@ -13,8 +13,10 @@ Memory layout. ``W`` (float64, rows x B, state-major) holds per env, by row:
   (what ``physics.advance`` integrates in place);
 - ``2N + O_*``: the step's outputs (torque, voltage, w_mid, t, omega_ref, reward and
   its four terms), contiguous so that an info dict is one copy;
-- then inputs and memory: motor torque input, step count, actuator limits, previous
-  command, the delay line and (with observation noise) this step's standard normals.
+- then inputs and memory: motor torque input, step count, actuator limits, cos and
+  sin of theta (computed once per step for the observation, reused as the start of the
+  next step's integration), previous command, the delay line and (with observation
+  noise) this step's standard normals.
 
 ``Bo`` (bool, 5 x B) holds terminated, truncated, saturated, diverged, failure. ``C``
 (float64) is the configuration (indices ``C_*``), followed by the measured-channel
@@ -47,7 +49,7 @@ INLINE = dict(JIT, inline="always")
 O_TORQUE, O_VOLTAGE, O_WMID, O_T, O_OMREF, O_REWARD, O_VIB, O_TRACK, O_EFFORT, O_RATE = range(10)
 N_OUT = 10
 # memory rows, offsets from 2N + N_OUT
-M_TAU, M_STEPS, M_TLIM, M_VLIM, M_PREV = range(5)
+M_TAU, M_STEPS, M_TLIM, M_VLIM, M_COS, M_SIN, M_PREV = range(7)
 # bool rows
 B_TERM, B_TRUNC, B_SAT, B_DIV, B_FAIL = range(5)
 N_BOOL = 5
@@ -119,7 +121,7 @@ def _observe(W, C, obs, cols, base):
     n_act = int(C[C_NACT])
     prev = base + N_OUT + M_PREV
     n_meas = int(C[C_NMEAS])
-    encode_columns(obs, W, cols, base + O_OMREF, prev, n_act, C, C_FIXED + 2 * n_meas)
+    encode_columns(obs, W, cols, base + N_OUT + M_COS, base + O_OMREF, prev, n_act, C, C_FIXED + 2 * n_meas)
     sigma = C[C_NOISE]
     if sigma > 0.0:
         noise = prev + n_act * (1 + int(C[C_DELAY]))
@@ -156,12 +158,14 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
     tracking = C[C_PRESCRIBED] == 0.0
     r_steps = base + N_OUT + M_STEPS
     r_mid = base + O_WMID
+    r_cos = base + N_OUT + M_COS
     for b in range(b0, b1):
         steps = W[r_steps, b] + 1.0
         W[r_steps, b] = steps
         W[base + O_T, b] = steps * dt
         nan_acc[b - b0] = 0.0
         W[r_mid, b] = 0.0
+    _trig(W, r_cos, b0, b1)
     for i in range(2 * N):  # 0 where the state is finite, NaN where not
         for b in range(b0, b1):
             nan_acc[b - b0] += 0.0 * W[i, b]
@@ -195,6 +199,14 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
 
 
 @njit(**INLINE)
+def _trig(W, r_cos, b0, b1):
+    """cos and sin of theta (row 0) into rows r_cos, r_cos + 1 for the envs b0 <= b < b1."""
+    for b in range(b0, b1):
+        W[r_cos, b] = np.cos(W[0, b])
+        W[r_cos + 1, b] = np.sin(W[0, b])
+
+
+@njit(**INLINE)
 def _midspans(W, PM, n, row, b0, b1):
     """W[row, b] += midspan deflection of env b, b0 <= b < b1 (the row starts at 0): the
     sum of :func:`_midspan`, in the same order, one mode at a time."""
@@ -210,14 +222,13 @@ def _midspans(W, PM, n, row, b0, b1):
 
 
 @njit(**INLINE)
-def _advance_per_env(Y, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1):
+def _advance_per_env(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, work):
     """Physics of the envs b0 <= b < b1 that each have their own parameters (randomized):
     one single-column RK4 per env, sharing one set of stage arrays instead of allocating
-    a set per env."""
-    work = K.scratch(Y.shape[0], 1)
+    a set per env (``work``: :func:`~slidercrank_env.physics.kernels.scratch` for one column)."""
     for b in range(b0, b1):
-        K.rk4_run(Y[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b], PM[b],
-                  torque[b:b + 1], work)
+        K.rk4_run(Y[:, b:b + 1], cs0[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b],
+                  PM[b], torque[b:b + 1], work)
 
 
 def _build_kernels(stamp: int):
@@ -233,6 +244,7 @@ def _build_kernels(stamp: int):
         n = int(C[C_NMODES])
         base = 2 * (n + 1)
         Y = W[:base]
+        cs0 = W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1]
         tau = W[base + N_OUT + M_TAU]
         volt = W[base + O_VOLTAGE]
         torque = W[base + O_TORQUE]
@@ -242,15 +254,16 @@ def _build_kernels(stamp: int):
         per_env = C[C_PER_ENV] != 0.0
         cols = np.empty(min(B, K.BLOCK), dtype=np.int64)
         nan_acc = np.empty(min(B, K.BLOCK))
+        work = K.scratch(base, 1 if per_env else min(B, K.BLOCK))
         ended = 0
         for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
             b1 = min(b0 + K.BLOCK, B)
             _command(W, Bo, C, action, b0, b1, base)
             if per_env:
-                _advance_per_env(Y, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1)
+                _advance_per_env(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, work)
             else:
-                K.rk4_steps(Y[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[0], PM[0],
-                            torque[b0:b1])
+                K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[0],
+                          PM[0], torque[b0:b1], work)
             m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
             _observe(W, C, obs, cols[:m], base)
             for b in range(b0, b1):
@@ -293,6 +306,7 @@ def _build_kernels(stamp: int):
             for m in range(noise.shape[0]):
                 W[noise_row + m, b] = noise[m, j]
             W[base + O_WMID, b] = _midspan(W, PM, b, n)
+            _trig(W, base + N_OUT + M_COS, b, b + 1)
         _observe(W, C, obs, index, base)
 
     return step_kernel, reset_kernel

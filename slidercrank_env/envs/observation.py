@@ -31,22 +31,30 @@ SP_KIND, SP_PRESCRIBED, SP_N, SP_R, SP_OMEGA1, SP_COEF = range(6)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def encode_columns(out, X, cols, r_omega, r_prev, n_act, S, s0):
+def encode_columns(out, X, cols, r_cos, r_omega, r_prev, n_act, S, s0):
     """Write the observation rows ``out[b]`` (float32) for the env indices ``b`` in
     ``cols`` from the columns of the state-major float64 array ``X``: rows 0..2N-1 the
-    physical state [theta, q, theta_dot, q_dot] (SI), row ``r_omega`` the reference
-    speed, rows ``r_prev..`` the previous action; the packed layout spec is ``S[s0:]``.
+    physical state [theta, q, theta_dot, q_dot] (SI), rows ``r_cos``, ``r_cos + 1`` cos
+    and sin of theta (with ``r_cos < 0`` they are computed here), row ``r_omega`` the
+    reference speed, rows ``r_prev..`` the previous action; the packed layout spec is ``S[s0:]``.
     One pass per group of channels, so that each loop body is branch-free."""
     n = int(S[s0 + SP_N])
     N = n + 1
     r = S[s0 + SP_R]
     w1 = S[s0 + SP_OMEGA1]
     m = cols.shape[0]
+    if r_cos < 0:
+        for k in range(m):
+            b = cols[k]
+            out[b, 0] = np.cos(X[0, b])
+            out[b, 1] = np.sin(X[0, b])
+    else:
+        for k in range(m):
+            b = cols[k]
+            out[b, 0] = X[r_cos, b]
+            out[b, 1] = X[r_cos + 1, b]
     for k in range(m):
         b = cols[k]
-        theta = X[0, b]
-        out[b, 0] = math.cos(theta)
-        out[b, 1] = math.sin(theta)
         out[b, 2] = X[N, b] / w1
     j = 3
     if S[s0 + SP_PRESCRIBED] == 0.0:
@@ -187,7 +195,7 @@ class ObservationLayout:
         X = np.ascontiguousarray(np.concatenate([scalar[0], qq, scalar[1], qd, scalar[2], pa]))
         out = np.empty((X.shape[1], self.size), dtype=np.float32)
         r_omega = 2 * (n + 1)
-        encode_columns(out, X, np.arange(X.shape[1]), r_omega, r_omega + 1, n_a, self.packed, 0)
+        encode_columns(out, X, np.arange(X.shape[1]), -1, r_omega, r_omega + 1, n_a, self.packed, 0)
         return out.reshape(batch + (self.size,))
 
     @staticmethod

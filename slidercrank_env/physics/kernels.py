@@ -284,15 +284,20 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
     theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
     ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed."""
-    rk4_run(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out,
-            scratch(Y.shape[0], min(BLOCK, Y.shape[1])))
+    B = Y.shape[1]
+    cs0 = np.empty((2, B))
+    for b in range(B):
+        cs0[0, b] = np.cos(Y[0, b])
+        cs0[1, b] = np.sin(Y[0, b])
+    rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, scratch(Y.shape[0], min(BLOCK, B)))
 
 
 @njit(**INLINE)
-def rk4_run(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
-    """:func:`rk4_steps` on caller-made ``work`` = :func:`scratch` (W, nb_max): lets a caller
-    that advances many single-column batches (one parameter set per env, the randomized
-    envs) allocate once per control step instead of once per env."""
+def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
+    """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
+    states (the environments keep them from the observation) on caller-made ``work`` =
+    :func:`scratch` (W, nb_max): lets a caller that advances many single-column batches
+    (one parameter set per env, the randomized envs) allocate once per control step."""
     W, Btot = Y.shape
     hs = dt / n_sub
     y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
@@ -301,40 +306,40 @@ def rk4_run(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
         nb = min(nb_max, Btot - b0)
         yv, csv, ytv, ctv, Tv, Mv, hv, Fv, accv = (y[:, :nb], cs[:, :nb], yt[:, :nb], ct[:, :nb],
                                                    T[:, :nb], M[:, :, :nb], h[:, :nb], F[:, :nb], acc[:, :nb])
+        kv = k[:, :, :nb]
+        kcv = kc[:, :, :nb]
         tauv = tau[b0:b0 + nb]
         voltv = volt[b0:b0 + nb]
         for j in range(W):
             for b in range(nb):
                 yv[j, b] = Y[j, b0 + b]
         for b in range(nb):
-            csv[0, b] = np.cos(yv[0, b])
-            csv[1, b] = np.sin(yv[0, b])
+            csv[0, b] = cs0[0, b0 + b]
+            csv[1, b] = cs0[1, b0 + b]
             tq[b] = 0.0
         for _ in range(n_sub):
             for st in range(4):
                 if st == 0:
-                    ytv[:, :] = yv
-                    ctv[:, :] = csv
+                    derivative(yv, csv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[0], kcv[0])
                 else:
                     f = hs if st == 3 else 0.5 * hs
                     for j in range(W):
                         for b in range(nb):
-                            ytv[j, b] = yv[j, b] + f * k[st - 1, j, b]
+                            ytv[j, b] = yv[j, b] + f * kv[st - 1, j, b]
                     for j in range(2):
                         for b in range(nb):
-                            ctv[j, b] = csv[j, b] + f * kc[st - 1, j, b]
-                derivative(ytv, ctv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv,
-                           k[st, :, :nb], kc[st, :, :nb])
+                            ctv[j, b] = csv[j, b] + f * kcv[st - 1, j, b]
+                    derivative(ytv, ctv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[st], kcv[st])
                 if prescribed:
                     wgt = 1.0 if (st == 0 or st == 3) else 2.0
                     for b in range(nb):
                         tq[b] += wgt * accv[0, b]
             for j in range(W):
                 for b in range(nb):
-                    yv[j, b] += hs / 6.0 * (k[0, j, b] + 2.0 * k[1, j, b] + 2.0 * k[2, j, b] + k[3, j, b])
+                    yv[j, b] += hs / 6.0 * (kv[0, j, b] + 2.0 * kv[1, j, b] + 2.0 * kv[2, j, b] + kv[3, j, b])
             for j in range(2):
                 for b in range(nb):
-                    csv[j, b] += hs / 6.0 * (kc[0, j, b] + 2.0 * kc[1, j, b] + 2.0 * kc[2, j, b] + kc[3, j, b])
+                    csv[j, b] += hs / 6.0 * (kcv[0, j, b] + 2.0 * kcv[1, j, b] + 2.0 * kcv[2, j, b] + kcv[3, j, b])
         for j in range(W):
             for b in range(nb):
                 Y[j, b0 + b] = yv[j, b]
