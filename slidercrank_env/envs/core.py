@@ -58,6 +58,7 @@ N_BOOL = 5
  C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_PER_ENV, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
  C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI) = range(25)
 C_FIXED = 25
+TWO_PI = 2 * math.pi
 
 
 def _dependency_stamp() -> int:
@@ -240,6 +241,9 @@ def _build_kernels(stamp: int):
         for k in range(action.shape[0]):
             if not np.isfinite(action[k]):
                 return -1
+        # borrowed from the caller, so views without refcounting are safe (see K.unmanaged)
+        W, Bo, C, PS, PM, action, obs = (K.unmanaged(W), K.unmanaged(Bo), K.unmanaged(C), K.unmanaged(PS),
+                                         K.unmanaged(PM), K.unmanaged(action), K.unmanaged(obs))
         B = W.shape[1]
         n = int(C[C_NMODES])
         base = 2 * (n + 1)
@@ -252,9 +256,10 @@ def _build_kernels(stamp: int):
         n_sub = int(C[C_NSUB])
         prescribed = C[C_PRESCRIBED] != 0.0
         per_env = C[C_PER_ENV] != 0.0
-        cols = np.empty(min(B, K.BLOCK), dtype=np.int64)
-        nan_acc = np.empty(min(B, K.BLOCK))
-        work = K.scratch(base, 1 if per_env else min(B, K.BLOCK))
+        cols_owner = np.empty(min(B, K.BLOCK), dtype=np.int64)
+        nan_owner = np.empty(min(B, K.BLOCK))
+        work_owner = K.scratch(base, 1 if per_env else min(B, K.BLOCK))
+        cols, nan_acc, work = K.unmanaged(cols_owner), K.unmanaged(nan_owner), K.unmanaged_scratch(work_owner)
         ended = 0
         for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
             b1 = min(b0 + K.BLOCK, B)
@@ -270,13 +275,18 @@ def _build_kernels(stamp: int):
                 ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]
         if C[C_DELAY] > 0.0:
             C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
+        K.keep_alive(cols_owner)
+        K.keep_alive(nan_owner)
+        K.keep_alive(work_owner)
         return ended
 
     @njit(**JIT)
-    def reset_kernel(W, Bo, C, PM, obs, index, theta0, q1, omega, noise, limits, table, at_speed, sigma):
-        """Start episodes in the envs ``index`` from the drawn crank angles, standard
-        normals for the mode-1 deflection (times ``sigma``), speeds and first noise;
-        "at_speed" interpolates the steady orbit ``table`` (see :mod:`.starting`)."""
+    def reset_kernel(W, Bo, C, PM, obs, index, u, q1, noise, limits, table, at_speed, sigma, omega_a, omega_b):
+        """Start episodes in the envs ``index`` from the drawn uniforms ``u`` (crank angle
+        2 pi u[0]; with two rows the speed omega_a + omega_b u[1], else omega_a), standard
+        normals ``q1`` for the mode-1 deflection (times ``sigma``) and the first noise;
+        "at_speed" interpolates the steady orbit ``table`` (see :mod:`.starting`). Returns
+        the number of envs (of all) that are still terminated or truncated."""
         stamp  # noqa: B018
         n = int(C[C_NMODES])
         N = n + 1
@@ -287,19 +297,21 @@ def _build_kernels(stamp: int):
         steady = np.empty(2 * n)
         for j in range(index.shape[0]):
             b = index[j]
+            theta0 = TWO_PI * u[0, j]
+            omega = omega_a + omega_b * u[1, j] if u.shape[0] > 1 else omega_a
             for r in range(noise_row):
                 W[r, b] = 0.0
             for r in range(Bo.shape[0]):
                 Bo[r, b] = False
-            W[0, b] = theta0[j]
+            W[0, b] = theta0
             if at_speed:
-                W[N, b] = omega[j]
-                orbit_state(table, w_lo, w_hi, omega[j], theta0[j], steady)
+                W[N, b] = omega
+                orbit_state(table, w_lo, w_hi, omega, theta0, steady)
                 for i in range(n):
                     W[1 + i, b] = steady[i]
                     W[N + 1 + i, b] = steady[n + i]
             W[1, b] += sigma * q1[j]
-            W[base + O_OMREF, b] = omega[j]
+            W[base + O_OMREF, b] = omega
             p = b if limits.shape[1] > 1 else 0
             W[base + N_OUT + M_TLIM, b] = limits[0, p]
             W[base + N_OUT + M_VLIM, b] = limits[1, p]
@@ -308,6 +320,10 @@ def _build_kernels(stamp: int):
             W[base + O_WMID, b] = _midspan(W, PM, b, n)
             _trig(W, base + N_OUT + M_COS, b, b + 1)
         _observe(W, C, obs, index, base)
+        ended = 0
+        for b in range(W.shape[1]):
+            ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]
+        return ended
 
     return step_kernel, reset_kernel
 
@@ -361,7 +377,11 @@ class BatchCore:
         self._no_noise = np.zeros((0, 0))
         w1, rng = self.params.omega_1, config["omega_ref_range"]
         self._omega_range = None if rng is None else (rng[0] * w1, rng[1] * w1)
-        self._omega_fixed = np.full(B, config["omega_ref"] * w1)
+        if self._omega_range is None:
+            self._omega_coefs = (config["omega_ref"] * w1, 0.0)
+        else:
+            lo, hi = self._omega_range
+            self._omega_coefs = (lo, hi - lo)
         self._at_speed = self.orbits is not None
         self._sigma = float(config["initial_deflection"])
         self._factor_range = np.array(list(self.randomize.values())).T.reshape(2, -1)
@@ -409,12 +429,13 @@ class BatchCore:
         c[C_HORIZON] = 0.0 if horizon is None else float(horizon)
 
     # ----- reset -----------------------------------------------------------------
-    def reset(self, index: np.ndarray, rng: np.random.Generator) -> None:
+    def reset(self, index: np.ndarray, rng: np.random.Generator) -> int:
         """Start new episodes in the envs ``index`` (sorted int64 array). Random draws, in
         this order: uniforms for the parameter factors (k x fields sorted by name), uniforms
         for the crank angle and (with a range) the reference speed ((1 or 2) x k), normals
         for the initial mode-1 deflection (k), then for the first observation noise.
-        "at_speed" starts on the steady orbit of the nominal rod (:mod:`.starting`)."""
+        "at_speed" starts on the steady orbit of the nominal rod (:mod:`.starting`).
+        Returns the number of envs (of all) still terminated or truncated."""
         k = len(index)
         if self.randomize:
             lo, hi = self._factor_range
@@ -422,16 +443,10 @@ class BatchCore:
             for b in index:
                 self._set_episode_params(int(b))
         u = rng.random((1 if self._omega_range is None else 2, k))
-        theta0 = 2 * math.pi * u[0]
-        if self._omega_range is None:
-            omega = self._omega_fixed[:k]
-        else:
-            lo, hi = self._omega_range
-            omega = lo + (hi - lo) * u[1]
         q1 = rng.standard_normal(k)
         noise = rng.standard_normal((self.noise_rows, k)) if self.noise_rows else self._no_noise
-        reset_kernel(self.W, self.Bo, self.C, self.PM, self.obs, index, theta0, q1, omega, noise, self.limits,
-                     self._table, self._at_speed, self._sigma)
+        return reset_kernel(self.W, self.Bo, self.C, self.PM, self.obs, index, u, q1, noise, self.limits, self._table,
+                            self._at_speed, self._sigma, *self._omega_coefs)
 
     def episode_params(self, b: int = 0) -> SliderCrankParams:
         """Physical parameters of env b's current episode (the nominal ones unless randomized)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any
 
 import gymnasium as gym
@@ -54,12 +55,14 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._q = core.W[1:n + 1, 0]
         self._q_dot = core.W[n + 2:base, 0]
         self._kernel_args = (core.W, core.Bo, core.C, core.PS, core.PM)
-        self._rows = (n + 1,) + tuple(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
-                                                          O_EFFORT, O_RATE, O_OMREF, O_REWARD))
+        self._noise = core.W[core.noise_row:, 0] if core.noise_rows else None
+        self._action_shape = core.action_shape
+        self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
+                                                                O_EFFORT, O_RATE, O_OMREF, O_REWARD)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_kernel_args"):
+        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_kernel_args", "_noise"):
             state.pop(key, None)
         state["_viewer"] = None
         return state
@@ -93,32 +96,33 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._started = True
         if self.render_mode == "human":
             self.render()
-        return self._obs.copy(), self._info(self._values.tolist(), self._flags.tolist())
+        return self._obs.copy(), self._reward_info(self._values.tolist(), self._flags.tolist())[1]
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         # the hot path: one compiled call, then a few list look-ups (see envs/core.py)
         a = action
-        if type(a) is not np.ndarray or a.shape != self._core.action_shape or a.dtype not in _FLOATS:
+        if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
             a = self._core.flat_action(a, self.action_space.shape)
-        if self._core.noise_rows:
-            self._np_random.standard_normal(out=self._core.W[self._core.noise_row:])
+        if self._noise is not None:
+            self._np_random.standard_normal(out=self._noise)
         if step_kernel(*self._kernel_args, a, self._core.obs) < 0:
             raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
-        v = self._values.tolist()
         f = self._flags.tolist()
         if self.render_mode == "human":
             self.render()
-        return self._obs.copy(), v[self._rows[-1]], f[B_TERM], False, self._info(v, f)
+        reward, info = self._reward_info(self._values.tolist(), f)
+        return self._obs.copy(), reward, f[B_TERM], False, info
 
-    def _info(self, v: list, f: list) -> dict:
-        thd, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref, _ = self._rows
-        return {
-            "theta": v[0], "theta_dot": v[thd], "q": self._q.copy(), "q_dot": self._q_dot.copy(),
-            "w_mid": v[w_mid], "t": v[t], "torque": v[torque], "voltage": v[voltage], "saturated": f[B_SAT],
-            "reward_terms": {"vibration": v[vib], "tracking": v[track], "effort": v[effort], "rate": v[rate]},
-            "diverged": f[B_DIV], "failure": f[B_FAIL], "omega_ref": v[omega_ref],
+    def _reward_info(self, v: list, f: list) -> tuple[float, dict]:
+        """The step's reward and info dict from the core's output column ``v`` and flags ``f``."""
+        theta, theta_dot, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref, reward = self._pick(v)
+        return reward, {
+            "theta": theta, "theta_dot": theta_dot, "q": self._q.copy(), "q_dot": self._q_dot.copy(),
+            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[B_SAT],
+            "reward_terms": {"vibration": vib, "tracking": track, "effort": effort, "rate": rate},
+            "diverged": f[B_DIV], "failure": f[B_FAIL], "omega_ref": omega_ref,
         }
 
     def render(self):

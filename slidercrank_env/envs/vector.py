@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,9 @@ from .core import B_DIV, B_FAIL, B_SAT, B_TERM, B_TRUNC, O_EFFORT, O_OMREF, O_RA
 from .single import check_render_mode
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+INFO_KEYS = ("theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
+             "diverged", "failure", "omega_ref")
+TERM_KEYS = ("vibration", "tracking", "effort", "rate")
 
 
 class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
@@ -45,10 +49,17 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._n_pending = 0
         every = np.ones(self.num_envs, dtype=np.bool_)
         every.flags.writeable = False
-        self._masks = dict.fromkeys(("_theta", "_theta_dot", "_q", "_q_dot", "_w_mid", "_t", "_torque", "_voltage",
-                                     "_saturated", "_reward_terms", "_diverged", "_failure", "_omega_ref"), every)
-        self._term_masks = dict.fromkeys(("_vibration", "_tracking", "_effort", "_rate"), every)
+        self._info_template = dict.fromkeys(INFO_KEYS)
+        self._info_template.update(dict.fromkeys(["_" + k for k in INFO_KEYS], every))
+        self._terms_template = dict.fromkeys(TERM_KEYS)
+        self._terms_template.update(dict.fromkeys(["_" + k for k in TERM_KEYS], every))
         self._started = False
+        n, b = core.n, core.base
+        self._reward_row = b + O_REWARD
+        self._q_rows, self._q_dot_rows = slice(1, n + 1), slice(n + 2, b)
+        self._pick_values = itemgetter(0, n + 1, *(b + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_OMREF, O_VIB,
+                                                                   O_TRACK, O_EFFORT, O_RATE)))
+        self._pick_flags = itemgetter(B_SAT, B_DIV, B_FAIL)
 
     # ----- contract attributes -----------------------------------------------------
     @property
@@ -98,37 +109,39 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             a = self._core.flat_action(a, self._action_shape)
         core = self._core
         if self._n_pending:
-            index = np.flatnonzero(self._pending)
-            if len(index) < self.num_envs:
-                ended = core.step(a.reshape(-1), self._np_random)
-            elif not np.all(np.isfinite(a)):
-                raise ValueError(f"action must be finite (no NaN or inf), got {actions!r}")
-            core.reset(index, self._np_random)  # overwrites the step of the envs being reset
-            ended = int(np.count_nonzero(core.Bo[B_TERM] | core.Bo[B_TRUNC]))
+            ended = self._step_with_resets(a.ravel(), actions)
         else:
-            ended = core.step(a.reshape(-1), self._np_random)
+            ended = core.step(a.ravel(), self._np_random)
         values, flags = core.W[:core.info_rows].copy(), core.Bo.copy()
-        terminated, truncated = flags[B_TERM], flags[B_TRUNC]
         self._n_pending = ended
         if ended:
-            self._pending = terminated | truncated
-        return core.obs.copy(), values[core.base + O_REWARD], terminated, truncated, self._info(values, flags)
+            self._pending = flags[B_TERM] | flags[B_TRUNC]
+        return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
+                self._info(values, flags))
+
+    def _step_with_resets(self, a: np.ndarray, actions) -> int:
+        """Step the running envs and reset the ones that ended in the previous step."""
+        core = self._core
+        index = np.flatnonzero(self._pending)
+        if len(index) < self.num_envs:
+            core.step(a, self._np_random)
+        elif not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite (no NaN or inf), got {actions!r}")
+        return core.reset(index, self._np_random)  # overwrites the step of the envs being reset
 
     def _info(self, v: np.ndarray, f: np.ndarray) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
         boolean mask ``_key``, here always all True and shared read-only) from fresh
         copies ``v``, ``f`` of the core's output rows and flags."""
-        n, b = self._core.n, self._core.base
-        terms = {"vibration": v[b + O_VIB], "tracking": v[b + O_TRACK], "effort": v[b + O_EFFORT],
-                 "rate": v[b + O_RATE]}
-        terms.update(self._term_masks)
-        info = {
-            "theta": v[0], "theta_dot": v[n + 1], "q": v[1:n + 1].T, "q_dot": v[n + 2:b].T,
-            "w_mid": v[b + O_WMID], "t": v[b + O_T], "torque": v[b + O_TORQUE], "voltage": v[b + O_VOLTAGE],
-            "saturated": f[B_SAT], "reward_terms": terms, "diverged": f[B_DIV], "failure": f[B_FAIL],
-            "omega_ref": v[b + O_OMREF],
-        }
-        info.update(self._masks)
+        theta, theta_dot, w_mid, t, torque, voltage, omega_ref, vib, track, effort, rate = self._pick_values(v)
+        terms = self._terms_template.copy()  # masks in place; assigning keeps the key order
+        terms["vibration"], terms["tracking"], terms["effort"], terms["rate"] = vib, track, effort, rate
+        info = self._info_template.copy()
+        info["theta"], info["theta_dot"] = theta, theta_dot
+        info["q"], info["q_dot"] = v[self._q_rows].T, v[self._q_dot_rows].T
+        info["w_mid"], info["t"], info["torque"], info["voltage"] = w_mid, t, torque, voltage
+        info["saturated"], info["diverged"], info["failure"] = self._pick_flags(f)
+        info["reward_terms"], info["omega_ref"] = terms, omega_ref
         return info
 
     def render(self):

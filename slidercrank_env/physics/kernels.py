@@ -21,7 +21,9 @@ by :func:`slidercrank_env.physics.model.pack`.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
@@ -36,6 +38,35 @@ BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
 (T_C, T_D, T_P, T_DP, T_S, T_CC, T_DD, T_DDD, T_A1, T_A1D, T_Q2, T_Q2D, T_U, T_XT, T_GAM,
  T_DEN, T_NUM) = range(17)
 T_SIZE = 17
+
+
+@intrinsic
+def unmanaged(typingctx, arr):
+    """A view of ``arr`` without numba's reference count (a null meminfo).
+
+    Every array variable of an inlined call costs an atomic incref/decref pair; a step at
+    small batch sizes spent a third of its time in them. Views of an unmanaged array are
+    unmanaged, so their refcount operations become a null test. The caller must keep the
+    owner alive while the view is used (a borrowed argument, or :func:`keep_alive`)."""
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(arr)(context, builder, value=args[0])
+        dst = context.make_array(arr)(context, builder)
+        for name in ("parent", "nitems", "itemsize", "data", "shape", "strides"):
+            setattr(dst, name, getattr(src, name))
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        return dst._getvalue()
+    return arr(arr), codegen
+
+
+@intrinsic
+def keep_alive(typingctx, obj):
+    """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
+    def codegen(context, builder, signature, args):
+        return context.get_dummy_value()
+    return types.none(obj), codegen
 
 
 @njit(**INLINE)
@@ -276,6 +307,14 @@ def scratch(W, nb_max):
             np.empty(nb_max))
 
 
+@njit(**INLINE)
+def unmanaged_scratch(work):
+    """:func:`unmanaged` views of the arrays of a :func:`scratch` tuple (keep ``work`` alive)."""
+    y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
+    return (unmanaged(y), unmanaged(cs), unmanaged(yt), unmanaged(ct), unmanaged(k), unmanaged(kc), unmanaged(T),
+            unmanaged(M), unmanaged(h), unmanaged(F), unmanaged(acc), unmanaged(tq))
+
+
 @njit(**JIT)
 def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
@@ -289,7 +328,11 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     for b in range(B):
         cs0[0, b] = np.cos(Y[0, b])
         cs0[1, b] = np.sin(Y[0, b])
-    rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, scratch(Y.shape[0], min(BLOCK, B)))
+    work = scratch(Y.shape[0], min(BLOCK, B))
+    rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed, unmanaged(ps),
+            unmanaged(pm), unmanaged(torque_out), unmanaged_scratch(work))
+    keep_alive(work)
+    keep_alive(cs0)
 
 
 @njit(**INLINE)
