@@ -39,6 +39,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--solve-ivp-steps", type=int, default=100, help="steps per solve_ivp chunk (100)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
+    parser.add_argument("--plot", metavar="PATH", default=None,
+                        help="also save a bar chart of the ratios against the targets (PNG or SVG)")
 
 
 def _single_case(env_id: str, n_steps: int, seed: int) -> Callable[[], float]:
@@ -166,6 +168,30 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot(rows: list[dict], path: str) -> None:
+    """Bar chart of the ratios (log scale), the targets as ticks, parity as a line."""
+    import matplotlib.pyplot as plt
+
+    cases = [r for r in rows if "solve_ivp" not in r["case"]]
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    x = np.arange(len(cases))
+    ratios = [r["ratio"] for r in cases]
+    ax.bar(x, ratios, color=["tab:green" if r["target"] and r["ratio"] >= r["target"] else "tab:blue" for r in cases])
+    for i, r in enumerate(cases):
+        ax.text(i, r["ratio"] * 1.08, f"{r['ratio']:.2f}x", ha="center", fontsize=8)
+        if r["target"]:
+            ax.plot([i - 0.4, i + 0.4], [r["target"]] * 2, color="tab:red", lw=2)
+    ax.axhline(1.0, color="0.4", lw=0.8, ls="--")
+    ax.set_yscale("log")
+    ax.set_xticks(x, [r["case"].replace(" (gym.make)", "").replace("SliderCrank", "SC").replace("single ", "single\n")
+                      .replace("vector ", "vector\n") for r in cases], fontsize=8)
+    ax.set_ylabel("times faster than reference")
+    ax.set_title("slidercrank bench: ratio to Pendulum-v1 / CartPoleVectorEnv (red: target)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.single_steps < 1 or args.vector_env_steps < 1 or args.solve_ivp_steps < 1:
         raise SystemExit("bench: --repeats and the step counts must be positive")
@@ -177,4 +203,8 @@ def run(args: argparse.Namespace) -> int:
                           "repeats": args.repeats, "rows": rows}, indent=2))
     else:
         print(format_table(rows))
+    if args.plot:
+        plot(rows, args.plot)
+        if not args.json:
+            print(f"saved {args.plot}")
     return 0

@@ -214,7 +214,7 @@ def test_sb3_subproc_vec_env_with_module_prefixed_id():
         venv.close()
 
 
-def test_bench_machinery_smoke():
+def test_bench_machinery_smoke(tmp_path):
     """The benchmark's plumbing (no timing assertions: speed is measured by ``slidercrank bench``)."""
     from slidercrank_env import bench
 
@@ -224,3 +224,5 @@ def test_bench_machinery_smoke():
     assert [r["reference"] for r in rows] == ["Pendulum-v1", "Pendulum-v1", "CartPoleVectorEnv N=4", "solve_ivp"]
     assert all(r["us_per_step"] > 0 and r["ratio"] > 0 for r in rows)
     assert "ratio" in bench.format_table(rows)
+    bench.plot(rows, str(tmp_path / "ratios.png"))
+    assert (tmp_path / "ratios.png").stat().st_size > 1000

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 from numba.core import cgutils
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
@@ -40,17 +40,24 @@ BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
 T_SIZE = 17
 
 
-@intrinsic
-def unmanaged(typingctx, arr):
-    """A view of ``arr`` without numba's reference count (a null meminfo).
+def unmanaged(arr):
+    """A view of ``arr`` without numba's reference count (a null meminfo); plain Python
+    (``NUMBA_DISABLE_JIT``) gets ``arr`` itself.
 
     Every array variable of an inlined call costs an atomic incref/decref pair; a step at
     small batch sizes spent a third of its time in them. Views of an unmanaged array are
     unmanaged, so their refcount operations become a null test. The caller must keep the
     owner alive while the view is used (a borrowed argument, or :func:`keep_alive`)."""
-    if not isinstance(arr, types.Array):
-        return None
+    return arr
 
+
+def keep_alive(obj):
+    """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
+    return None
+
+
+@intrinsic
+def _null_meminfo_view(typingctx, arr):
     def codegen(context, builder, signature, args):
         src = context.make_array(arr)(context, builder, value=args[0])
         dst = context.make_array(arr)(context, builder)
@@ -62,11 +69,21 @@ def unmanaged(typingctx, arr):
 
 
 @intrinsic
-def keep_alive(typingctx, obj):
-    """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
+def _use(typingctx, obj):
     def codegen(context, builder, signature, args):
         return context.get_dummy_value()
     return types.none(obj), codegen
+
+
+@overload(unmanaged, inline="always")
+def _unmanaged_impl(arr):
+    if isinstance(arr, types.Array):
+        return lambda arr: _null_meminfo_view(arr)
+
+
+@overload(keep_alive, inline="always")
+def _keep_alive_impl(obj):
+    return lambda obj: _use(obj)
 
 
 @njit(**INLINE)
