@@ -183,6 +183,10 @@ def plot(rows: list[dict], path: str) -> None:
             ax.plot([i - 0.4, i + 0.4], [r["target"]] * 2, color="tab:red", lw=2)
     ax.axhline(1.0, color="0.4", lw=0.8, ls="--")
     ax.set_yscale("log")
+    from matplotlib.ticker import FuncFormatter
+
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if round(v / 10 ** np.floor(np.log10(v))) in (2, 3, 5) else ""))
     ax.set_xticks(x, [r["case"].replace(" (gym.make)", "").replace("SliderCrank", "SC").replace("single ", "single\n")
                       .replace("vector ", "vector\n") for r in cases], fontsize=8)
     ax.set_ylabel("times faster than reference")

@@ -200,6 +200,16 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
 
 
 @njit(**INLINE)
+def _list_ended(Bo, b0, b1, k, ended_index):
+    """Append the envs b0 <= b < b1 that terminated or truncated to ``ended_index[:k]``;
+    returns the new count (branch-free: every index is written, the count advances on ended)."""
+    for b in range(b0, b1):
+        ended_index[k] = b
+        k += Bo[B_TERM, b] | Bo[B_TRUNC, b]
+    return k
+
+
+@njit(**INLINE)
 def _trig(W, r_cos, b0, b1):
     """cos and sin of theta (row 0) into rows r_cos, r_cos + 1 for the envs b0 <= b < b1."""
     for b in range(b0, b1):
@@ -234,16 +244,18 @@ def _advance_per_env(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b
 
 def _build_kernels(stamp: int):
     @njit(**JIT)
-    def step_kernel(W, Bo, C, PS, PM, action, obs):
+    def step_kernel(W, Bo, C, PS, PM, action, obs, ended_index):
         """One control step of every env. Returns -1 (nothing changed) if an action is
-        not finite, else the number of envs that terminated or truncated."""
+        not finite, else the number k of envs that terminated or truncated, whose indices
+        are then ``ended_index[:k]`` (ascending)."""
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
         for k in range(action.shape[0]):
             if not np.isfinite(action[k]):
                 return -1
         # borrowed from the caller, so views without refcounting are safe (see K.unmanaged)
-        W, Bo, C, PS, PM, action, obs = (K.unmanaged(W), K.unmanaged(Bo), K.unmanaged(C), K.unmanaged(PS),
-                                         K.unmanaged(PM), K.unmanaged(action), K.unmanaged(obs))
+        W, Bo, C, PS, PM, action, obs, ended_index = (
+            K.unmanaged(W), K.unmanaged(Bo), K.unmanaged(C), K.unmanaged(PS), K.unmanaged(PM), K.unmanaged(action),
+            K.unmanaged(obs), K.unmanaged(ended_index))
         B = W.shape[1]
         n = int(C[C_NMODES])
         base = 2 * (n + 1)
@@ -271,8 +283,7 @@ def _build_kernels(stamp: int):
                           PM[0], torque[b0:b1], work)
             m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
             _observe(W, C, obs, cols[:m], base)
-            for b in range(b0, b1):
-                ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]
+            ended = _list_ended(Bo, b0, b1, ended, ended_index)
         if C[C_DELAY] > 0.0:
             C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
         K.keep_alive(cols_owner)
@@ -281,12 +292,14 @@ def _build_kernels(stamp: int):
         return ended
 
     @njit(**JIT)
-    def reset_kernel(W, Bo, C, PM, obs, index, u, q1, noise, limits, table, at_speed, sigma, omega_a, omega_b):
+    def reset_kernel(W, Bo, C, PM, obs, index, u, q1, noise, limits, table, at_speed, sigma, omega_a, omega_b,
+                     ended_index):
         """Start episodes in the envs ``index`` from the drawn uniforms ``u`` (crank angle
         2 pi u[0]; with two rows the speed omega_a + omega_b u[1], else omega_a), standard
         normals ``q1`` for the mode-1 deflection (times ``sigma``) and the first noise;
         "at_speed" interpolates the steady orbit ``table`` (see :mod:`.starting`). Returns
-        the number of envs (of all) that are still terminated or truncated."""
+        the number k of envs (of all) still terminated or truncated, listed (after
+        ``index`` is read) in ``ended_index[:k]``."""
         stamp  # noqa: B018
         n = int(C[C_NMODES])
         N = n + 1
@@ -320,10 +333,7 @@ def _build_kernels(stamp: int):
             W[base + O_WMID, b] = _midspan(W, PM, b, n)
             _trig(W, base + N_OUT + M_COS, b, b + 1)
         _observe(W, C, obs, index, base)
-        ended = 0
-        for b in range(W.shape[1]):
-            ended += Bo[B_TERM, b] | Bo[B_TRUNC, b]
-        return ended
+        return _list_ended(Bo, 0, W.shape[1], 0, ended_index)
 
     return step_kernel, reset_kernel
 
@@ -361,6 +371,7 @@ class BatchCore:
         self.W = np.zeros((self.noise_row + self.noise_rows, B))
         self.Bo = np.zeros((N_BOOL, B), dtype=np.bool_)
         self.obs = np.zeros((B, lay.size), dtype=np.float32)
+        self.ended = np.zeros(B, dtype=np.int64)  # ended[:k]: the envs that ended (k from step / reset)
         self.randomize = config["randomize"]
         ps, pm = self.model.packed
         copies = B if self.randomize else 1
@@ -446,7 +457,7 @@ class BatchCore:
         q1 = rng.standard_normal(k)
         noise = rng.standard_normal((self.noise_rows, k)) if self.noise_rows else self._no_noise
         return reset_kernel(self.W, self.Bo, self.C, self.PM, self.obs, index, u, q1, noise, self.limits, self._table,
-                            self._at_speed, self._sigma, *self._omega_coefs)
+                            self._at_speed, self._sigma, *self._omega_coefs, self.ended)
 
     def episode_params(self, b: int = 0) -> SliderCrankParams:
         """Physical parameters of env b's current episode (the nominal ones unless randomized)."""
@@ -466,7 +477,7 @@ class BatchCore:
         Returns the number of envs that terminated or truncated."""
         if self.noise_rows:
             rng.standard_normal(out=self.W[self.noise_row:])
-        ended = step_kernel(self.W, self.Bo, self.C, self.PS, self.PM, action, self.obs)
+        ended = step_kernel(self.W, self.Bo, self.C, self.PS, self.PM, action, self.obs, self.ended)
         if ended < 0:
             raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
         return ended

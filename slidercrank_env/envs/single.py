@@ -107,7 +107,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             a = self._core.flat_action(a, self.action_space.shape)
         if self._noise is not None:
             self._np_random.standard_normal(out=self._noise)
-        if step_kernel(*self._kernel_args, a, self._core.obs) < 0:
+        if step_kernel(*self._kernel_args, a, self._core.obs, self._core.ended) < 0:
             raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
         f = self._flags.tolist()
         if self.render_mode == "human":

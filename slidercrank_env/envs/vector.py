@@ -45,8 +45,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._action_shape = (self.num_envs, lay.n_actions)
-        self._pending = np.zeros(self.num_envs, dtype=np.bool_)  # ended last step: reset in the next
-        self._n_pending = 0
+        self._n_pending = 0  # envs that ended last step, reset in the next: core.ended[:_n_pending]
         every = np.ones(self.num_envs, dtype=np.bool_)
         every.flags.writeable = False
         self._info_template = dict.fromkeys(INFO_KEYS)
@@ -90,9 +89,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},), got {mask!r}")
             index = np.flatnonzero(mask)
-        self._core.reset(index, self.np_random)
-        self._pending[index] = False
-        self._n_pending = int(np.count_nonzero(self._pending))
+        self._n_pending = self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
         return core.obs.copy(), self._info(core.W[:core.info_rows].copy(), core.Bo.copy())
@@ -114,15 +111,13 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             ended = core.step(a.ravel(), self._np_random)
         values, flags = core.W[:core.info_rows].copy(), core.Bo.copy()
         self._n_pending = ended
-        if ended:
-            self._pending = flags[B_TERM] | flags[B_TRUNC]
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
                 self._info(values, flags))
 
     def _step_with_resets(self, a: np.ndarray, actions) -> int:
         """Step the running envs and reset the ones that ended in the previous step."""
         core = self._core
-        index = np.flatnonzero(self._pending)
+        index = core.ended[:self._n_pending].copy()  # the step below overwrites core.ended
         if len(index) < self.num_envs:
             core.step(a, self._np_random)
         elif not np.all(np.isfinite(a)):
