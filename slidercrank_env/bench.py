@@ -185,8 +185,10 @@ def plot(rows: list[dict], path: str) -> None:
     ax.set_yscale("log")
     from matplotlib.ticker import FuncFormatter
 
-    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if round(v / 10 ** np.floor(np.log10(v))) in (2, 3, 5) else ""))
+    def label(v, _pos):
+        return f"{v:g}" if round(v / 10 ** np.floor(np.log10(v))) in (1, 2, 3, 5) else ""
+    ax.yaxis.set_major_formatter(FuncFormatter(label))
+    ax.yaxis.set_minor_formatter(FuncFormatter(label))
     ax.set_xticks(x, [r["case"].replace(" (gym.make)", "").replace("SliderCrank", "SC").replace("single ", "single\n")
                       .replace("vector ", "vector\n") for r in cases], fontsize=8)
     ax.set_ylabel("times faster than reference")

@@ -27,8 +27,8 @@ def substeps(model: SliderCrankModel, dt: float, max_step: float | None = None) 
 def advance(model: SliderCrankModel, Y: np.ndarray, torque: np.ndarray, voltage: np.ndarray, dt: float,
             n_sub: int, prescribed: bool, torque_out: np.ndarray) -> None:
     """The hot path, in place: Y is state-major, shape (2N, B), C-contiguous float64;
-    torque, voltage and torque_out have shape (B,). No validation, no allocation: callers
-    (the environments) check shapes once at construction."""
+    torque, voltage and torque_out have shape (B,). No validation: callers check shapes
+    once, at construction."""
     K.rk4_steps(Y, torque, voltage, dt, n_sub, prescribed, *model.packed, torque_out)
 
 
