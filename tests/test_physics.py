@@ -635,3 +635,40 @@ def test_prescribed_rk4_holds_speed_and_reports_mean_torque():
     mean_torque = 0.5 * gw @ torque
     assert np.ptp(torque) > 0.05 * abs(mean_torque)                # the torque does vary
     assert tq == pytest.approx(mean_torque, rel=1e-7)
+
+
+def test_unmanaged_views_alias_their_owner():
+    """The refcount-free views used inside the step kernel (kernels.unmanaged) read and
+    write the owner's memory with its shape and strides, also for a strided slice, and an
+    owner allocated inside compiled code outlives its views up to keep_alive."""
+    from numba import njit
+
+    from slidercrank_env.physics import kernels
+
+    @njit
+    def fill_through_view(a):
+        v = kernels.unmanaged(a)
+        for i in range(v.shape[0]):
+            for j in range(v.shape[1]):
+                v[i, j] = 10.0 * i + j
+        return v.strides[0], v.strides[1]
+
+    @njit
+    def sum_of_scratch(n):
+        owner = np.empty(n)
+        v = kernels.unmanaged(owner)
+        for i in range(n):
+            v[i] = i
+        s = 0.0
+        for i in range(n):
+            s += v[i]
+        kernels.keep_alive(owner)
+        return s
+
+    base = np.zeros((6, 5))
+    strided = base[::2, 1:4]
+    assert fill_through_view(strided) == strided.strides
+    expected = 10.0 * np.arange(3)[:, None] + np.arange(3)[None, :]
+    assert np.array_equal(strided, expected)
+    assert np.count_nonzero(base) == np.count_nonzero(expected)  # nothing written outside the view
+    assert sum_of_scratch(1000) == 999 * 1000 / 2
