@@ -233,13 +233,18 @@ def _midspans(W, PM, n, row, b0, b1):
 
 
 @njit(**INLINE)
-def _advance_per_env(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, work):
-    """Physics of the envs b0 <= b < b1 that each have their own parameters (randomized):
-    one single-column RK4 per env, sharing one set of stage arrays instead of allocating
-    a set per env (``work``: :func:`~slidercrank_env.physics.kernels.scratch` for one column)."""
-    for b in range(b0, b1):
-        K.rk4_run(Y[:, b:b + 1], cs0[:, b:b + 1], tau[b:b + 1], volt[b:b + 1], dt, n_sub, prescribed, PS[b],
-                  PM[b], torque[b:b + 1], work)
+def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work):
+    """Physics of the envs b0 <= b < b1: one RK4 call on the block, or with per-env
+    parameters (randomized) one single-column call per env, all on the stage arrays
+    ``work`` (:func:`~slidercrank_env.physics.kernels.scratch`). One call site of the
+    inlined integrator, so that it is compiled once per kernel."""
+    n_calls = b1 - b0 if per_env else 1
+    for c in range(n_calls):
+        lo = b0 + c if per_env else b0
+        hi = lo + 1 if per_env else b1
+        p = lo if per_env else 0
+        K.rk4_run(Y[:, lo:hi], cs0[:, lo:hi], tau[lo:hi], volt[lo:hi], dt, n_sub, prescribed, PS[p], PM[p],
+                  torque[lo:hi], work)
 
 
 def _build_kernels(stamp: int):
@@ -270,17 +275,13 @@ def _build_kernels(stamp: int):
         per_env = C[C_PER_ENV] != 0.0
         cols_owner = np.empty(min(B, K.BLOCK), dtype=np.int64)
         nan_owner = np.empty(min(B, K.BLOCK))
-        work_owner = K.scratch(base, 1 if per_env else min(B, K.BLOCK))
+        work_owner = K.scratch(base, min(B, K.BLOCK))
         cols, nan_acc, work = K.unmanaged(cols_owner), K.unmanaged(nan_owner), K.unmanaged_scratch(work_owner)
         ended = 0
         for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
             b1 = min(b0 + K.BLOCK, B)
             _command(W, Bo, C, action, b0, b1, base)
-            if per_env:
-                _advance_per_env(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, work)
-            else:
-                K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[0],
-                          PM[0], torque[b0:b1], work)
+            _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work)
             m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
             _observe(W, C, obs, cols[:m], base)
             ended = _list_ended(Bo, b0, b1, ended, ended_index)

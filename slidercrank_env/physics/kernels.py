@@ -379,9 +379,8 @@ def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
             tq[b] = 0.0
         for _ in range(n_sub):
             for st in range(4):
-                if st == 0:
-                    derivative(yv, csv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[0], kcv[0])
-                else:
+                ys, cs_s = yv, csv  # stage 1 evaluates at the step's start
+                if st > 0:
                     f = hs if st == 3 else 0.5 * hs
                     for j in range(W):
                         for b in range(nb):
@@ -389,7 +388,8 @@ def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
                     for j in range(2):
                         for b in range(nb):
                             ctv[j, b] = csv[j, b] + f * kcv[st - 1, j, b]
-                    derivative(ytv, ctv, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[st], kcv[st])
+                    ys, cs_s = ytv, ctv
+                derivative(ys, cs_s, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[st], kcv[st])
                 if prescribed:
                     wgt = 1.0 if (st == 0 or st == 3) else 2.0
                     for b in range(nb):
