@@ -374,7 +374,7 @@ def claim_peak_grows_with_r(res: ConstantSpeedResult) -> ClaimCheck:
     per_r = peaks / np.array(rs)
     return ClaimCheck(
         "§3.4 (Fig. 7) and §5: the resonance peak amplifies as the crank length increases.",
-        f"Peak near Ω = 1: " + ", ".join(f"{1e3 * a:.3g} mm" for a in peaks) + f" for r = "
+        "Peak near Ω = 1: " + ", ".join(f"{1e3 * a:.3g} mm" for a in peaks) + " for r = "
         + ", ".join(f"{r:g}" for r in rs) + f" m - about proportional to r (peak/r = {per_r.min():.3g}-"
         f"{per_r.max():.3g}), since the forcing ω²F(θ) scales with r. (Above a few cm the linear "
         "model's amplitude exceeds l/10, beyond small deflections.)",
