@@ -166,7 +166,7 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
         W[base + O_T, b] = steps * dt
         nan_acc[b - b0] = 0.0
         W[r_mid, b] = 0.0
-    _trig(W, r_cos, b0, b1)
+    K.cos_sin(W, W[r_cos:r_cos + 2], b0, b1)
     for i in range(2 * N):  # 0 where the state is finite, NaN where not
         for b in range(b0, b1):
             nan_acc[b - b0] += 0.0 * W[i, b]
@@ -207,14 +207,6 @@ def _list_ended(Bo, b0, b1, k, ended_index):
         ended_index[k] = b
         k += Bo[B_TERM, b] | Bo[B_TRUNC, b]
     return k
-
-
-@njit(**INLINE)
-def _trig(W, r_cos, b0, b1):
-    """cos and sin of theta (row 0) into rows r_cos, r_cos + 1 for the envs b0 <= b < b1."""
-    for b in range(b0, b1):
-        W[r_cos, b] = np.cos(W[0, b])
-        W[r_cos + 1, b] = np.sin(W[0, b])
 
 
 @njit(**INLINE)
@@ -332,7 +324,7 @@ def _build_kernels(stamp: int):
             for m in range(noise.shape[0]):
                 W[noise_row + m, b] = noise[m, j]
             W[base + O_WMID, b] = _midspan(W, PM, b, n)
-            _trig(W, base + N_OUT + M_COS, b, b + 1)
+            K.cos_sin(W, W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1], b, b + 1)
         _observe(W, C, obs, index, base)
         return _list_ended(Bo, 0, W.shape[1], 0, ended_index)
 

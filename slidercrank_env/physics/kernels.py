@@ -325,6 +325,15 @@ def scratch(W, nb_max):
 
 
 @njit(**INLINE)
+def cos_sin(Y, cs, b0, b1):
+    """cs[0, b], cs[1, b] = cos, sin of theta = Y[0, b] for b0 <= b < b1: the start of an RK4
+    period (:func:`rk4_run`'s ``cs0``), also kept by the environments between steps."""
+    for b in range(b0, b1):
+        cs[0, b] = np.cos(Y[0, b])
+        cs[1, b] = np.sin(Y[0, b])
+
+
+@njit(**INLINE)
 def unmanaged_scratch(work):
     """:func:`unmanaged` views of the arrays of a :func:`scratch` tuple (keep ``work`` alive)."""
     y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
@@ -342,9 +351,7 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed."""
     B = Y.shape[1]
     cs0 = np.empty((2, B))
-    for b in range(B):
-        cs0[0, b] = np.cos(Y[0, b])
-        cs0[1, b] = np.sin(Y[0, b])
+    cos_sin(Y, cs0, 0, B)
     work = scratch(Y.shape[0], min(BLOCK, B))
     rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed, unmanaged(ps),
             unmanaged(pm), unmanaged(torque_out), unmanaged_scratch(work))
