@@ -226,3 +226,27 @@ def test_bench_machinery_smoke(tmp_path):
     assert "ratio" in bench.format_table(rows)
     bench.plot(rows, str(tmp_path / "ratios.png"))
     assert (tmp_path / "ratios.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("kwargs", VARIANTS[1:])
+def test_vector_pickle_round_trip_continues_identically_through_autoresets(kwargs):
+    """All arrays of the core are views of one arena: a clone must rebind them to its own
+    copy (a clone that shared or split them would drift), pending resets included."""
+    import pickle
+
+    envs = make_vec("SliderCrank-v0", 6, max_episode_steps=30, **kwargs)
+    envs.reset(seed=3)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1.5, 1.5, (90, 6, 2)).astype(np.float32)
+    for a in actions[:25]:
+        envs.step(a)
+    clone = pickle.loads(pickle.dumps(envs))
+    resets = 0
+    for a in actions[25:]:
+        r1, r2 = envs.step(a), clone.step(a)
+        resets += int(r1[2].sum() + r1[3].sum())
+        for x, y in zip(r1[:4], r2[:4]):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(r1[4]["q"], r2[4]["q"])
+    assert resets > 0  # the continued stretch went through autoresets
+    assert clone.unwrapped._core.W.base is not envs.unwrapped._core.W.base

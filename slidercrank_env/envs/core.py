@@ -1,13 +1,22 @@
 """The one batched step shared by every slider-crank environment.
 
-:class:`BatchCore` holds B environments in preallocated arrays; the single env is a
+:class:`BatchCore` holds B environments in one preallocated arena; the single env is a
 batch of one, the vector env a batch of ``num_envs``, so both run the same code and
 consume their random generator identically. A control step is ONE compiled call,
-:func:`step_kernel`: clip and scale the actions, pass them through the delay line,
-advance the physics (``physics.kernels.rk4_steps``, the project's only dynamics), then
-per env the checks, reward terms and observation. No Python or numpy work per env.
+:func:`step_kernel` (arena, action): clip and scale the actions, pass them through the
+delay line, advance the physics (``physics.kernels.rk4_steps``, the project's only
+dynamics), then per env the checks, reward terms and observation; with autoreset (the
+vector envs) the envs that ended in the previous step are reset in the same call, from
+random draws the core has written into the arena. No Python or numpy work per env.
 
-Memory layout. ``W`` (float64, rows x B, state-major) holds per env, by row:
+Memory layout. The arena ``A`` (float64) starts with a header (``H_*``: counts and the
+offsets of the sections), then holds, each at a multiple of 64 bytes: the configuration ``C``
+(indices ``C_*``, then the measured-channel indices, their observation bounds and the
+packed observation spec), ``W``, ``Bo``, the env index list ``pending``, the float32
+observations, the packed parameters ``PS``/``PM``, the reset draws, the actuator limits
+and the steady-orbit table. :func:`arena_views` cuts them out, compiled in the kernels
+and as plain numpy in the core, so both see the same layout. ``W`` (rows x B,
+state-major) holds per env, by row:
 
 - ``0 .. 2N-1``: the physical state ``[theta, q_1..q_n, theta_dot, q_dot_1..q_dot_n]``
   (what ``physics.advance`` integrates in place);
@@ -18,9 +27,7 @@ Memory layout. ``W`` (float64, rows x B, state-major) holds per env, by row:
   next step's integration), previous command, the delay line and (with observation
   noise) this step's standard normals.
 
-``Bo`` (bool, 5 x B) holds terminated, truncated, saturated, diverged, failure. ``C``
-(float64) is the configuration (indices ``C_*``), followed by the measured-channel
-indices, their observation bounds and the packed observation spec.
+``Bo`` (bool, 5 x B) holds terminated, truncated, saturated, diverged, failure.
 """
 
 from __future__ import annotations
@@ -56,8 +63,12 @@ N_BOOL = 5
 # configuration vector
 (C_DT, C_NSUB, C_PRESCRIBED, C_BOUND, C_NACT, C_NMODES, C_DELAY, C_POS, C_HORIZON, C_WSCALE, C_WFAIL,
  C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_PER_ENV, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
- C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI) = range(25)
-C_FIXED = 25
+ C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI, C_AUTORESET, C_AT_SPEED, C_SIGMA, C_OMEGA_A, C_OMEGA_B) = range(30)
+C_FIXED = 30
+# arena header: float64 slots holding counts and the offsets (in float64 words) of the sections
+(H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE, H_NPEND, H_U_ROWS, H_NOISE_ROWS, H_T0, H_T1, H_T2,
+ H_NC, H_C, H_W, H_BO, H_PENDING, H_OBS, H_PS, H_PM, H_U, H_Q1, H_RNOISE, H_LIMITS, H_TABLE) = range(24)
+H_SIZE = 24
 TWO_PI = 2 * math.pi
 
 
@@ -239,94 +250,184 @@ def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, p
                   torque[lo:hi], work)
 
 
+@njit(**INLINE)
+def _words(count, per_word):
+    """float64 words that hold ``count`` items of which ``per_word`` fit in a word."""
+    return (count + per_word - 1) // per_word
+
+
+@njit(**INLINE)
+def _section(A, slot, size):
+    o = int(A[slot])
+    return A[o:o + size]
+
+
+@njit(**INLINE)
+def arena_views(A):
+    """The arrays of a :class:`BatchCore` arena ``A``: config ``C``, state-major ``W``, flags
+    ``Bo``, the env index list ``pending``, observations ``obs`` and the packed parameters
+    ``PS``, ``PM``, as views of ``A`` (compiled into the kernels; the core calls the same
+    function uncompiled, ``arena_views.py_func``, for its numpy views)."""
+    B, n, copies = int(A[H_B]), int(A[H_NMODES]), int(A[H_COPIES])
+    rows, size = int(A[H_ROWS]), int(A[H_OBS_SIZE])
+    C = _section(A, H_C, int(A[H_NC]))
+    W = _section(A, H_W, rows * B).reshape((rows, B))
+    Bo = _section(A, H_BO, _words(N_BOOL * B, 8)).view(np.bool_)[:N_BOOL * B].reshape((N_BOOL, B))
+    pending = _section(A, H_PENDING, B).view(np.int64)
+    obs = _section(A, H_OBS, _words(B * size, 2)).view(np.float32)[:B * size].reshape((B, size))
+    PS = _section(A, H_PS, copies * K.PS_SIZE).reshape((copies, K.PS_SIZE))
+    PM = _section(A, H_PM, copies * n * K.PM_SIZE).reshape((copies, n, K.PM_SIZE))
+    return C, W, Bo, pending, obs, PS, PM
+
+
+@njit(**INLINE)
+def reset_views(A, k):
+    """The reset inputs of an arena for ``k`` envs: uniforms ``u`` (rows x k), mode-1
+    normals ``q1`` (k), first-noise normals (noise rows x k), actuator limits (2 x copies)
+    and the steady-orbit table."""
+    copies, u_rows, noise_rows = int(A[H_COPIES]), int(A[H_U_ROWS]), int(A[H_NOISE_ROWS])
+    u = _section(A, H_U, u_rows * k).reshape((u_rows, k))
+    q1 = _section(A, H_Q1, k)
+    noise = _section(A, H_RNOISE, noise_rows * k).reshape((noise_rows, k))
+    limits = _section(A, H_LIMITS, 2 * copies).reshape((2, copies))
+    t0, t1, t2 = int(A[H_T0]), int(A[H_T1]), int(A[H_T2])
+    table = _section(A, H_TABLE, t0 * t1 * t2).reshape((t0, t1, t2))
+    return u, q1, noise, limits, table
+
+
+@njit(**INLINE)
+def _step_envs(W, Bo, C, PS, PM, action, obs):
+    """Command, physics, checks, reward and observation of every env, block by block."""
+    B = W.shape[1]
+    n = int(C[C_NMODES])
+    base = 2 * (n + 1)
+    Y = W[:base]
+    cs0 = W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1]
+    tau = W[base + N_OUT + M_TAU]
+    volt = W[base + O_VOLTAGE]
+    torque = W[base + O_TORQUE]
+    dt = C[C_DT]
+    n_sub = int(C[C_NSUB])
+    prescribed = C[C_PRESCRIBED] != 0.0
+    per_env = C[C_PER_ENV] != 0.0
+    cols_owner = np.empty(min(B, K.BLOCK), dtype=np.int64)
+    nan_owner = np.empty(min(B, K.BLOCK))
+    work_owner = K.scratch(base, min(B, K.BLOCK))
+    cols, nan_acc, work = K.unmanaged(cols_owner), K.unmanaged(nan_owner), K.unmanaged_scratch(work_owner)
+    for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
+        b1 = min(b0 + K.BLOCK, B)
+        _command(W, Bo, C, action, b0, b1, base)
+        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work)
+        m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
+        _observe(W, C, obs, cols[:m], base)
+    if C[C_DELAY] > 0.0:
+        C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
+    K.keep_alive(cols_owner)
+    K.keep_alive(nan_owner)
+    K.keep_alive(work_owner)
+
+
+@njit(**INLINE)
+def _reset_envs(A, W, Bo, C, PM, obs, index):
+    """Start episodes in the envs ``index`` from the arena's reset inputs (:func:`reset_views`):
+    crank angle 2 pi u[0]; with two rows of u the speed omega_a + omega_b u[1], else omega_a;
+    the mode-1 deflection sigma q1 (added to the steady orbit with "at_speed") and the first
+    observation noise."""
+    n = int(C[C_NMODES])
+    N = n + 1
+    base = 2 * N
+    n_act = int(C[C_NACT])
+    noise_row = base + N_OUT + M_PREV + n_act * (1 + int(C[C_DELAY]))
+    w_lo, w_hi = C[C_ORBIT_LO], C[C_ORBIT_HI]
+    at_speed = C[C_AT_SPEED] != 0.0
+    sigma, omega_a, omega_b = C[C_SIGMA], C[C_OMEGA_A], C[C_OMEGA_B]
+    u, q1, noise, limits, table = reset_views(A, index.shape[0])
+    steady = np.empty(2 * n)
+    for j in range(index.shape[0]):
+        b = index[j]
+        theta0 = TWO_PI * u[0, j]
+        omega = omega_a + omega_b * u[1, j] if u.shape[0] > 1 else omega_a
+        for r in range(noise_row):
+            W[r, b] = 0.0
+        for r in range(Bo.shape[0]):
+            Bo[r, b] = False
+        W[0, b] = theta0
+        if at_speed:
+            W[N, b] = omega
+            orbit_state(table, w_lo, w_hi, omega, theta0, steady)
+            for i in range(n):
+                W[1 + i, b] = steady[i]
+                W[N + 1 + i, b] = steady[n + i]
+        W[1, b] += sigma * q1[j]
+        W[base + O_OMREF, b] = omega
+        p = b if limits.shape[1] > 1 else 0
+        W[base + N_OUT + M_TLIM, b] = limits[0, p]
+        W[base + N_OUT + M_VLIM, b] = limits[1, p]
+        for m in range(noise.shape[0]):
+            W[noise_row + m, b] = noise[m, j]
+        W[base + O_WMID, b] = _midspan(W, PM, b, n)
+        K.cos_sin(W, W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1], b, b + 1)
+    _observe(W, C, obs, index, base)
+
+
+@njit(**INLINE)
+def _close(A, Bo, C, pending):
+    """List the envs that are terminated or truncated in ``pending``; with autoreset (the
+    vector envs) they are the next call's resets. Returns their number."""
+    k = _list_ended(Bo, 0, Bo.shape[1], 0, pending)
+    A[H_NPEND] = k if C[C_AUTORESET] != 0.0 else 0
+    return k
+
+
 def _build_kernels(stamp: int):
+    # step_arrays and reset_arrays are separate compiled functions, not inlined, on purpose:
+    # there the arena's sections arrive as array arguments. Inlined into the kernels, where
+    # LLVM sees them all derived from one buffer, it cannot keep them apart, a third of the
+    # loops stay scalar and a step at N = 64 or 1024 takes 1.6-1.8x as long (measured).
     @njit(**JIT)
-    def step_kernel(W, Bo, C, PS, PM, action, obs, ended_index):
-        """One control step of every env. Returns -1 (nothing changed) if an action is
-        not finite, else the number k of envs that terminated or truncated, whose indices
-        are then ``ended_index[:k]`` (ascending)."""
+    def step_arrays(W, Bo, C, PS, PM, action, obs):
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
+        _step_envs(W, Bo, C, PS, PM, action, obs)
+
+    @njit(**JIT)
+    def reset_arrays(A, W, Bo, C, PM, obs, index):
+        stamp  # noqa: B018
+        _reset_envs(A, W, Bo, C, PM, obs, index)
+
+    @njit(**JIT)
+    def step_kernel(A, action):
+        """One control step of the arena ``A`` of a :class:`BatchCore`: first every env is
+        stepped, unless all are pending; then the pending envs (``pending[:A[H_NPEND]]``,
+        with their reset inputs drawn into ``A``) start new episodes instead. Returns -1
+        (nothing changed) if an action is not finite, -2 if ``action`` has the wrong size,
+        else the number k of envs that terminated or truncated, listed in ``pending[:k]``."""
+        stamp  # noqa: B018
         for k in range(action.shape[0]):
             if not np.isfinite(action[k]):
                 return -1
         # borrowed from the caller, so views without refcounting are safe (see K.unmanaged)
-        W, Bo, C, PS, PM, action, obs, ended_index = (
-            K.unmanaged(W), K.unmanaged(Bo), K.unmanaged(C), K.unmanaged(PS), K.unmanaged(PM), K.unmanaged(action),
-            K.unmanaged(obs), K.unmanaged(ended_index))
+        A, action = K.unmanaged(A), K.unmanaged(action)
+        C, W, Bo, pending, obs, PS, PM = arena_views(A)
         B = W.shape[1]
-        n = int(C[C_NMODES])
-        base = 2 * (n + 1)
-        Y = W[:base]
-        cs0 = W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1]
-        tau = W[base + N_OUT + M_TAU]
-        volt = W[base + O_VOLTAGE]
-        torque = W[base + O_TORQUE]
-        dt = C[C_DT]
-        n_sub = int(C[C_NSUB])
-        prescribed = C[C_PRESCRIBED] != 0.0
-        per_env = C[C_PER_ENV] != 0.0
-        cols_owner = np.empty(min(B, K.BLOCK), dtype=np.int64)
-        nan_owner = np.empty(min(B, K.BLOCK))
-        work_owner = K.scratch(base, min(B, K.BLOCK))
-        cols, nan_acc, work = K.unmanaged(cols_owner), K.unmanaged(nan_owner), K.unmanaged_scratch(work_owner)
-        ended = 0
-        for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
-            b1 = min(b0 + K.BLOCK, B)
-            _command(W, Bo, C, action, b0, b1, base)
-            _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work)
-            m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
-            _observe(W, C, obs, cols[:m], base)
-            ended = _list_ended(Bo, b0, b1, ended, ended_index)
-        if C[C_DELAY] > 0.0:
-            C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
-        K.keep_alive(cols_owner)
-        K.keep_alive(nan_owner)
-        K.keep_alive(work_owner)
-        return ended
+        if action.shape[0] != B * int(C[C_NACT]):
+            return -2
+        n_pending = int(A[H_NPEND])
+        if n_pending < B:
+            step_arrays(W, Bo, C, PS, PM, action, obs)
+        if n_pending > 0:
+            reset_arrays(A, W, Bo, C, PM, obs, pending[:n_pending])
+        return _close(A, Bo, C, pending)
 
     @njit(**JIT)
-    def reset_kernel(W, Bo, C, PM, obs, index, u, q1, noise, limits, table, at_speed, sigma, omega_a, omega_b,
-                     ended_index):
-        """Start episodes in the envs ``index`` from the drawn uniforms ``u`` (crank angle
-        2 pi u[0]; with two rows the speed omega_a + omega_b u[1], else omega_a), standard
-        normals ``q1`` for the mode-1 deflection (times ``sigma``) and the first noise;
-        "at_speed" interpolates the steady orbit ``table`` (see :mod:`.starting`). Returns
-        the number k of envs (of all) still terminated or truncated, listed (after
-        ``index`` is read) in ``ended_index[:k]``."""
+    def reset_kernel(A):
+        """Start episodes in the envs ``pending[:A[H_NPEND]]`` from the reset inputs drawn into
+        the arena ``A``. Returns the number k of envs (of all) still terminated or truncated,
+        listed in ``pending[:k]``."""
         stamp  # noqa: B018
-        n = int(C[C_NMODES])
-        N = n + 1
-        base = 2 * N
-        n_act = int(C[C_NACT])
-        noise_row = base + N_OUT + M_PREV + n_act * (1 + int(C[C_DELAY]))
-        w_lo, w_hi = C[C_ORBIT_LO], C[C_ORBIT_HI]
-        steady = np.empty(2 * n)
-        for j in range(index.shape[0]):
-            b = index[j]
-            theta0 = TWO_PI * u[0, j]
-            omega = omega_a + omega_b * u[1, j] if u.shape[0] > 1 else omega_a
-            for r in range(noise_row):
-                W[r, b] = 0.0
-            for r in range(Bo.shape[0]):
-                Bo[r, b] = False
-            W[0, b] = theta0
-            if at_speed:
-                W[N, b] = omega
-                orbit_state(table, w_lo, w_hi, omega, theta0, steady)
-                for i in range(n):
-                    W[1 + i, b] = steady[i]
-                    W[N + 1 + i, b] = steady[n + i]
-            W[1, b] += sigma * q1[j]
-            W[base + O_OMREF, b] = omega
-            p = b if limits.shape[1] > 1 else 0
-            W[base + N_OUT + M_TLIM, b] = limits[0, p]
-            W[base + N_OUT + M_VLIM, b] = limits[1, p]
-            for m in range(noise.shape[0]):
-                W[noise_row + m, b] = noise[m, j]
-            W[base + O_WMID, b] = _midspan(W, PM, b, n)
-            K.cos_sin(W, W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1], b, b + 1)
-        _observe(W, C, obs, index, base)
-        return _list_ended(Bo, 0, W.shape[1], 0, ended_index)
+        A = K.unmanaged(A)
+        C, W, Bo, pending, obs, PS, PM = arena_views(A)
+        reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
+        return _close(A, Bo, C, pending)
 
     return step_kernel, reset_kernel
 
@@ -334,20 +435,35 @@ def _build_kernels(stamp: int):
 step_kernel, reset_kernel = _build_kernels(_dependency_stamp())
 
 
+def raise_bad_action(code: int, action, shape: tuple[int, ...]) -> None:
+    """The error for a negative return code of :func:`step_kernel`."""
+    if code == -2:
+        raise ValueError(f"action must have {shape[0]} values, got {np.shape(action)}")
+    raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
+
 
 class BatchCore:
-    """B slider-crank environments of one task and config in preallocated arrays.
+    """B slider-crank environments of one task and config in one preallocated arena.
 
     ``config`` is a resolved config (:func:`~slidercrank_env.envs.config.env_config`);
     ``horizon`` the time limit in steps (sets ``truncated``), None for none (the single
-    env, where gym.make's TimeLimit truncates).
+    env, where gym.make's TimeLimit truncates); with ``autoreset`` (the vector envs) the
+    envs that end in a step are reset in the next one (Gymnasium's next-step autoreset).
+
+    Every array the kernels read or write is a view of one float64 arena ``A`` (header,
+    config ``C``, state ``W``, flags ``Bo``, env index list ``pending``, observations
+    ``obs``, parameters ``PS``/``PM``, reset inputs, limits, orbit table), so that a step
+    is one compiled call with two array arguments: each array argument costs numba about
+    85 ns of unboxing, more than the physics of a small batch.
     """
 
-    def __init__(self, config: dict, prescribed: bool, num_envs: int, horizon: int | None):
+    def __init__(self, config: dict, prescribed: bool, num_envs: int, horizon: int | None,
+                 autoreset: bool = False):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.config = config
         self.prescribed = bool(prescribed)
+        self.autoreset = bool(autoreset)
         self.num_envs = B = int(num_envs)
         self.params: SliderCrankParams = nominal_params(config)
         self.model = SliderCrankModel(self.params)
@@ -361,35 +477,63 @@ class BatchCore:
         self.measured = lay.measured
         self.noise_rows = len(self.measured) if config["obs_noise"] > 0 else 0
         self.noise_row = self.mem + M_PREV + self.n_act * (1 + self.delay)
-        self.W = np.zeros((self.noise_row + self.noise_rows, B))
-        self.Bo = np.zeros((N_BOOL, B), dtype=np.bool_)
-        self.obs = np.zeros((B, lay.size), dtype=np.float32)
-        self.ended = np.zeros(B, dtype=np.int64)  # ended[:k]: the envs that ended (k from step / reset)
         self.randomize = config["randomize"]
-        ps, pm = self.model.packed
-        copies = B if self.randomize else 1
-        self.PS = np.repeat(ps[None], copies, axis=0)
-        self.PM = np.repeat(pm[None], copies, axis=0)
         self.factors = np.ones((B, len(self.randomize)))
-        self.limits = np.empty((2, copies))
-        self.limits[0], self.limits[1] = self.params.torque_limit, self.params.voltage_limit
-        self.C = self._config_vector(horizon)
         self.orbits = SteadyOrbits(self.model, *self.speed_range()) if config["start"] == "at_speed" else None
-        self._table = self.orbits.table if self.orbits is not None else np.zeros((1, 1, 2 * self.n))
-        if self.orbits is not None:
-            self.C[C_ORBIT_LO], self.C[C_ORBIT_HI] = self.orbits.speed_span
-        self._no_noise = np.zeros((0, 0))
         w1, rng = self.params.omega_1, config["omega_ref_range"]
         self._omega_range = None if rng is None else (rng[0] * w1, rng[1] * w1)
-        if self._omega_range is None:
-            self._omega_coefs = (config["omega_ref"] * w1, 0.0)
-        else:
-            lo, hi = self._omega_range
-            self._omega_coefs = (lo, hi - lo)
-        self._at_speed = self.orbits is not None
-        self._sigma = float(config["initial_deflection"])
         self._factor_range = np.array(list(self.randomize.values())).T.reshape(2, -1)
         self.action_shape = (B * self.n_act,)
+        self.n_pending = 0  # envs to reset in the next step (autoreset): pending[:n_pending]
+        self.A = self._arena(horizon)
+        self._bind_views()
+
+    def _arena(self, horizon: int | None) -> np.ndarray:
+        """The arena: header, then each section at a multiple of 8 words (64 bytes) from the start, filled."""
+        B, copies = self.num_envs, (self.num_envs if self.randomize else 1)
+        table = self.orbits.table if self.orbits is not None else np.zeros((1, 1, 2 * self.n))
+        C = self._config_vector(horizon)
+        rows, size = self.noise_row + self.noise_rows, self.layout.size
+        u_rows = 1 if self._omega_range is None else 2
+        sizes = {H_C: len(C), H_W: rows * B, H_BO: -(-N_BOOL * B // 8), H_PENDING: B, H_OBS: -(-B * size // 2),
+                 H_PS: copies * K.PS_SIZE, H_PM: copies * self.n * K.PM_SIZE, H_U: u_rows * B, H_Q1: B,
+                 H_RNOISE: self.noise_rows * B, H_LIMITS: 2 * copies, H_TABLE: table.size}
+        header = np.zeros(H_SIZE)
+        header[[H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE]] = B, self.n, copies, rows, size
+        header[[H_U_ROWS, H_NOISE_ROWS, H_NC]] = u_rows, self.noise_rows, len(C)
+        header[[H_T0, H_T1, H_T2]] = table.shape
+        offset = -(-H_SIZE // 8) * 8
+        for slot, words in sizes.items():
+            header[slot] = offset
+            offset += -(-words // 8) * 8
+        A = np.zeros(offset)
+        A[:H_SIZE] = header
+        C_, _, _, _, _, PS, PM = arena_views.py_func(A)
+        C_[:] = C
+        ps, pm = self.model.packed
+        PS[:], PM[:] = ps, pm
+        limits = reset_views.py_func(A, 0)[3]
+        limits[0], limits[1] = self.params.torque_limit, self.params.voltage_limit
+        _section.py_func(A, H_TABLE, table.size)[:] = table.ravel()
+        return A
+
+    def _bind_views(self) -> None:
+        """The arena's sections as numpy views (rebuilt after unpickling)."""
+        self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = arena_views.py_func(self.A)
+        self.limits = reset_views.py_func(self.A, 0)[3]
+        self._noise = self.W[self.noise_row:]
+        self._u_rows = int(self.A[H_U_ROWS])
+        self._inputs = [_section.py_func(self.A, slot, self.num_envs * rows)
+                        for slot, rows in ((H_U, self._u_rows), (H_Q1, 1), (H_RNOISE, self.noise_rows))]
+
+    _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "_noise", "_inputs")
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     def _config_vector(self, horizon: int | None) -> np.ndarray:
         cfg, p, lay = self.config, self.params, self.layout
@@ -407,6 +551,16 @@ class BatchCore:
         c[C_MAX_SPEED] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
         c[C_QMAX], c[C_QDMAX] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
         c[C_NMEAS] = len(self.measured)
+        c[C_AUTORESET], c[C_AT_SPEED] = float(self.autoreset), float(self.orbits is not None)
+        if self.orbits is not None:
+            c[C_ORBIT_LO], c[C_ORBIT_HI] = self.orbits.speed_span
+        c[C_SIGMA] = float(cfg["initial_deflection"])
+        w1 = p.omega_1
+        if self._omega_range is None:
+            c[C_OMEGA_A], c[C_OMEGA_B] = cfg["omega_ref"] * w1, 0.0
+        else:
+            lo, hi = self._omega_range
+            c[C_OMEGA_A], c[C_OMEGA_B] = lo, hi - lo
         high = lay.bounds(cfg["obs_noise"], cfg["ideal_actuators"])[1].astype(np.float64)
         c = np.concatenate([c, self.measured.astype(np.float64), high[self.measured], lay.packed])
         self._c_horizon(c, horizon)
@@ -432,25 +586,36 @@ class BatchCore:
             raise ValueError(f"max_episode_steps must be a positive integer or None, got {horizon!r}")
         c[C_HORIZON] = 0.0 if horizon is None else float(horizon)
 
-    # ----- reset -----------------------------------------------------------------
+    # ----- reset ---------------------------------------------------------------
     def reset(self, index: np.ndarray, rng: np.random.Generator) -> int:
-        """Start new episodes in the envs ``index`` (sorted int64 array). Random draws, in
-        this order: uniforms for the parameter factors (k x fields sorted by name), uniforms
-        for the crank angle and (with a range) the reference speed ((1 or 2) x k), normals
-        for the initial mode-1 deflection (k), then for the first observation noise.
-        "at_speed" starts on the steady orbit of the nominal rod (:mod:`.starting`).
-        Returns the number of envs (of all) still terminated or truncated."""
+        """Start new episodes in the envs ``index`` (sorted int64 array). Returns the number
+        of envs (of all) still terminated or truncated (with autoreset, reset in the next step)."""
         k = len(index)
+        self.pending[:k] = index
+        self.A[H_NPEND] = k
+        self._draw_reset_inputs(k, rng)
+        ended = reset_kernel(self.A)
+        if self.autoreset:
+            self.n_pending = ended
+        return ended
+
+    def _draw_reset_inputs(self, k: int, rng: np.random.Generator) -> None:
+        """Random draws for resetting the envs ``pending[:k]``, in this order: uniforms for the
+        parameter factors (k x fields sorted by name), uniforms for the crank angle and (with
+        a range) the reference speed ((1 or 2) x k), normals for the initial mode-1
+        deflection (k), then for the first observation noise ((noise rows) x k), written into
+        the arena. "at_speed" starts on the steady orbit of the nominal rod (:mod:`.starting`)."""
         if self.randomize:
+            index = self.pending[:k]
             lo, hi = self._factor_range
             self.factors[index] = lo + (hi - lo) * rng.random((k, len(lo)))
             for b in index:
                 self._set_episode_params(int(b))
-        u = rng.random((1 if self._omega_range is None else 2, k))
-        q1 = rng.standard_normal(k)
-        noise = rng.standard_normal((self.noise_rows, k)) if self.noise_rows else self._no_noise
-        return reset_kernel(self.W, self.Bo, self.C, self.PM, self.obs, index, u, q1, noise, self.limits, self._table,
-                            self._at_speed, self._sigma, *self._omega_coefs, self.ended)
+        u, q1, noise = self._inputs
+        rng.random(out=u[:self._u_rows * k].reshape(self._u_rows, k))
+        rng.standard_normal(out=q1[:k])
+        if self.noise_rows:
+            rng.standard_normal(out=noise[:self.noise_rows * k].reshape(self.noise_rows, k))
 
     def episode_params(self, b: int = 0) -> SliderCrankParams:
         """Physical parameters of env b's current episode (the nominal ones unless randomized)."""
@@ -466,13 +631,20 @@ class BatchCore:
 
     # ----- step ------------------------------------------------------------------
     def step(self, action: np.ndarray, rng: np.random.Generator) -> int:
-        """Advance every env by one control period; ``action`` flat (B * n_actions,).
-        Returns the number of envs that terminated or truncated."""
-        if self.noise_rows:
-            rng.standard_normal(out=self.W[self.noise_row:])
-        ended = step_kernel(self.W, self.Bo, self.C, self.PS, self.PM, action, self.obs, self.ended)
+        """Advance every env by one control period (with autoreset, the envs that ended in
+        the previous step start new episodes instead); ``action`` flat (B * n_actions,).
+        Returns the number of envs that terminated or truncated. A non-finite action raises
+        ``ValueError`` and changes no env (the random draws of this step are spent)."""
+        k = self.n_pending
+        if self.noise_rows and k < self.num_envs:
+            rng.standard_normal(out=self._noise)
+        if k:
+            self._draw_reset_inputs(k, rng)
+        ended = step_kernel(self.A, action)
         if ended < 0:
-            raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
+            raise_bad_action(ended, action, self.action_shape)
+        if self.autoreset:
+            self.n_pending = ended
         return ended
 
     def flat_action(self, action, shape: tuple[int, ...]) -> np.ndarray:

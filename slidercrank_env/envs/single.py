@@ -14,7 +14,7 @@ from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, O_TORQUE, \
-    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, step_kernel
+    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_kernel
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 RENDER_MODES = ("human", "rgb_array")
@@ -54,15 +54,15 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._obs = core.obs[0]
         self._q = core.W[1:n + 1, 0]
         self._q_dot = core.W[n + 2:base, 0]
-        self._kernel_args = (core.W, core.Bo, core.C, core.PS, core.PM)
-        self._noise = core.W[core.noise_row:, 0] if core.noise_rows else None
+        self._arena = core.A
+        self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
         self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
                                                                 O_EFFORT, O_RATE, O_OMREF, O_REWARD)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_kernel_args", "_noise"):
+        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_arena", "_noise"):
             state.pop(key, None)
         state["_viewer"] = None
         return state
@@ -107,8 +107,9 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             a = self._core.flat_action(a, self.action_space.shape)
         if self._noise is not None:
             self._np_random.standard_normal(out=self._noise)
-        if step_kernel(*self._kernel_args, a, self._core.obs, self._core.ended) < 0:
-            raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
+        code = step_kernel(self._arena, a)
+        if code < 0:
+            raise_bad_action(code, action, self._action_shape)
         f = self._flags.tolist()
         if self.render_mode == "human":
             self.render()

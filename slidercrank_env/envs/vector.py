@@ -34,7 +34,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
                  render_mode: str | None = None, **kwargs: Any):
         self.render_mode = check_render_mode(render_mode, ("rgb_array",))
         cfg = env_config(self._task, **kwargs)
-        self._core = core = BatchCore(cfg, self._task == CONSTANT_SPEED, num_envs, max_episode_steps)
+        self._core = core = BatchCore(cfg, self._task == CONSTANT_SPEED, num_envs, max_episode_steps, autoreset=True)
         self.num_envs = core.num_envs
         self.max_episode_steps = max_episode_steps
         lay = core.layout
@@ -45,7 +45,6 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._action_shape = (self.num_envs, lay.n_actions)
-        self._n_pending = 0  # envs that ended last step, reset in the next: core.ended[:_n_pending]
         every = np.ones(self.num_envs, dtype=np.bool_)
         every.flags.writeable = False
         self._info_template = dict.fromkeys(INFO_KEYS)
@@ -89,7 +88,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             if mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},), got {mask!r}")
             index = np.flatnonzero(mask)
-        self._n_pending = self._core.reset(index, self.np_random)
+        self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
         return core.obs.copy(), self._info(core.W[:core.info_rows].copy(), core.Bo.copy())
@@ -105,24 +104,10 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
             a = self._core.flat_action(a, self._action_shape)
         core = self._core
-        if self._n_pending:
-            ended = self._step_with_resets(a.ravel(), actions)
-        else:
-            ended = core.step(a.ravel(), self._np_random)
+        core.step(a.ravel(), self._np_random)
         values, flags = core.W[:core.info_rows].copy(), core.Bo.copy()
-        self._n_pending = ended
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
                 self._info(values, flags))
-
-    def _step_with_resets(self, a: np.ndarray, actions) -> int:
-        """Step the running envs and reset the ones that ended in the previous step."""
-        core = self._core
-        index = core.ended[:self._n_pending].copy()  # the step below overwrites core.ended
-        if len(index) < self.num_envs:
-            core.step(a, self._np_random)
-        elif not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite (no NaN or inf), got {actions!r}")
-        return core.reset(index, self._np_random)  # overwrites the step of the envs being reset
 
     def _info(self, v: np.ndarray, f: np.ndarray) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
