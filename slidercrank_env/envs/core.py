@@ -107,7 +107,9 @@ def _command(W, Bo, C, action, b0, b1, base):
         lim = mem + (M_VLIM if last else M_TLIM)
         for b in range(b0, b1):
             x = action[b * n_act + j]
-            a = min(max(x, -bound), bound)  # x is finite (checked before)
+            # clip by selects (x is finite, checked before): min/max compile to branches
+            a = x if x < bound else bound
+            a = a if a > -bound else -bound
             Bo[B_SAT, b] = Bo[B_SAT, b] | (x > bound) | (x < -bound)
             d = 0.5 * (a - W[mem + M_PREV + j, b])
             W[base + O_EFFORT, b] += a * a
