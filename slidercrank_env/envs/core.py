@@ -145,7 +145,8 @@ def _observe(W, C, obs, cols, base):
             for k in range(cols.shape[0]):
                 b = cols[k]
                 v = obs[b, i] + sigma * W[noise + m, b]
-                obs[b, i] = min(max(v, -hi), hi)
+                v = v if v < hi else hi  # selects, not min/max (branches)
+                obs[b, i] = v if v > -hi else -hi
 
 
 @njit(**INLINE)
@@ -199,7 +200,8 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
         W[base + O_TRACK, b] = track
         absurd = Bo[B_DIV, b]
         failure = (nan_acc[b - b0] == 0.0) & (abs(w_mid) > w_fail)
-        penalty = -c_fail * max(k_pen - steps + 1.0, 1.0)
+        left = k_pen - steps + 1.0
+        penalty = -c_fail * (left if left > 1.0 else 1.0)
         cost = -(w_v * vib + w_t * track + w_e * W[base + O_EFFORT, b] + w_r * W[base + O_RATE, b])
         W[base + O_REWARD, b] = penalty if absurd | failure else cost
         Bo[B_FAIL, b] = failure
