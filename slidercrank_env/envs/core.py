@@ -525,12 +525,23 @@ class BatchCore:
         """The arena's sections as numpy views (rebuilt after unpickling)."""
         self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = arena_views.py_func(self.A)
         self.limits = reset_views.py_func(self.A, 0)[3]
+        self.outputs = self.W[:self.info_rows]
         self._noise = self.W[self.noise_row:]
-        self._u_rows = int(self.A[H_U_ROWS])
-        self._inputs = [_section.py_func(self.A, slot, self.num_envs * rows)
-                        for slot, rows in ((H_U, self._u_rows), (H_Q1, 1), (H_RNOISE, self.noise_rows))]
+        self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "_noise", "_inputs")
+    _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "outputs", "_noise", "_draw_views")
+
+    def _reset_inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views of the arena's reset draws for k envs, (u, q1, noise) as :func:`reset_views`
+        reads them (cached: a vector step builds them for the same few k over and over)."""
+        views = self._draw_views.get(k)
+        if views is None:
+            u_rows = int(self.A[H_U_ROWS])
+            views = (_section.py_func(self.A, H_U, u_rows * k).reshape(u_rows, k),
+                     _section.py_func(self.A, H_Q1, k),
+                     _section.py_func(self.A, H_RNOISE, self.noise_rows * k).reshape(self.noise_rows, k))
+            self._draw_views[k] = views
+        return views
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
@@ -615,11 +626,11 @@ class BatchCore:
             self.factors[index] = lo + (hi - lo) * rng.random((k, len(lo)))
             for b in index:
                 self._set_episode_params(int(b))
-        u, q1, noise = self._inputs
-        rng.random(out=u[:self._u_rows * k].reshape(self._u_rows, k))
-        rng.standard_normal(out=q1[:k])
+        u, q1, noise = self._reset_inputs(k)
+        rng.random(out=u)
+        rng.standard_normal(out=q1)
         if self.noise_rows:
-            rng.standard_normal(out=noise[:self.noise_rows * k].reshape(self.noise_rows, k))
+            rng.standard_normal(out=noise)
 
     def episode_params(self, b: int = 0) -> SliderCrankParams:
         """Physical parameters of env b's current episode (the nominal ones unless randomized)."""

@@ -91,7 +91,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
-        return core.obs.copy(), self._info(core.W[:core.info_rows].copy(), core.Bo.copy())
+        return core.obs.copy(), self._info(core.outputs.copy(), core.Bo.copy())
 
     def step(self, actions):
         """Step every env. Autoreset ``AutoresetMode.NEXT_STEP``: an env that terminated
@@ -105,7 +105,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             a = self._core.flat_action(a, self._action_shape)
         core = self._core
         core.step(a.ravel(), self._np_random)
-        values, flags = core.W[:core.info_rows].copy(), core.Bo.copy()
+        values, flags = core.outputs.copy(), core.Bo.copy()
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
                 self._info(values, flags))
 
