@@ -92,3 +92,20 @@ def test_cli_help_does_not_load_torch():
         "from slidercrank_env import cli\n"
         "try:\n    cli.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0, e.code")
     assert not loaded & {"torch", "stable_baselines3", "agents", "baselines"}
+
+
+def test_second_process_loads_every_kernel_from_the_cache():
+    """A new process compiles nothing once the kernels are cached: numba keys a closure's
+    cache entries by its pickled cells, so a cell that pickles differently per process (a
+    dispatcher does) would recompile the step kernel (~40 s) in every new process."""
+    code = ("import numpy as np, gymnasium as gym, slidercrank_env\n"
+            "env = gym.make('SliderCrank-v0'); env.reset(seed=0); env.step(np.zeros(2, np.float32))\n"
+            "venv = gym.make_vec('SliderCrank-v0', num_envs=3, vectorization_mode='vector_entry_point')\n"
+            "venv.reset(seed=0); venv.step(np.zeros((3, 2), np.float32))\n")
+    env = dict(os.environ, NUMBA_DEBUG_CACHE="1")
+    for _ in range(2):  # the first run fills the cache if this test runs alone
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, env=env)
+        assert run.returncode == 0, run.stderr
+    log = (run.stdout + run.stderr).splitlines()
+    assert any("data loaded" in line and "step_kernel" in line for line in log)  # it did use the cache
+    assert not [line for line in log if "data saved" in line]

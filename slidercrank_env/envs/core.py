@@ -383,7 +383,7 @@ def _close(A, Bo, C, pending):
     return k
 
 
-def _build_kernels(stamp: int):
+def _build_array_kernels(stamp: int):
     # step_arrays and reset_arrays are separate compiled functions, not inlined, on purpose:
     # there the arena's sections arrive as array arguments. Inlined into the kernels, where
     # LLVM sees them all derived from one buffer, it cannot keep them apart, a third of the
@@ -398,6 +398,16 @@ def _build_kernels(stamp: int):
         stamp  # noqa: B018
         _reset_envs(A, W, Bo, C, PM, obs, index)
 
+    return step_arrays, reset_arrays
+
+
+_STAMP = _dependency_stamp()
+# module globals, not closure cells of the kernels: numba keys a closure's cache entries by
+# its pickled cells, and a dispatcher pickles with a per-process id (a cache miss each run)
+_step_arrays, _reset_arrays = _build_array_kernels(_STAMP)
+
+
+def _build_kernels(stamp: int):
     @njit(**JIT)
     def step_kernel(A, action):
         """One control step of the arena ``A`` of a :class:`BatchCore`: first every env is
@@ -417,9 +427,9 @@ def _build_kernels(stamp: int):
             return -2
         n_pending = int(A[H_NPEND])
         if n_pending < B:
-            step_arrays(W, Bo, C, PS, PM, action, obs)
+            _step_arrays(W, Bo, C, PS, PM, action, obs)
         if n_pending > 0:
-            reset_arrays(A, W, Bo, C, PM, obs, pending[:n_pending])
+            _reset_arrays(A, W, Bo, C, PM, obs, pending[:n_pending])
         return _close(A, Bo, C, pending)
 
     @njit(**JIT)
@@ -430,13 +440,13 @@ def _build_kernels(stamp: int):
         stamp  # noqa: B018
         A = K.unmanaged(A)
         C, W, Bo, pending, obs, PS, PM = arena_views(A)
-        reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
+        _reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
         return _close(A, Bo, C, pending)
 
     return step_kernel, reset_kernel
 
 
-step_kernel, reset_kernel = _build_kernels(_dependency_stamp())
+step_kernel, reset_kernel = _build_kernels(_STAMP)
 
 
 def raise_bad_action(code: int, action, shape: tuple[int, ...]) -> None:
