@@ -546,11 +546,7 @@ class BatchCore:
         reads them (cached: a vector step builds them for the same few k over and over)."""
         views = self._draw_views.get(k)
         if views is None:
-            u_rows = int(self.A[H_U_ROWS])
-            views = (_section.py_func(self.A, H_U, u_rows * k).reshape(u_rows, k),
-                     _section.py_func(self.A, H_Q1, k),
-                     _section.py_func(self.A, H_RNOISE, self.noise_rows * k).reshape(self.noise_rows, k))
-            self._draw_views[k] = views
+            views = self._draw_views[k] = reset_views.py_func(self.A, k)[:3]
         return views
 
     def __getstate__(self) -> dict:
@@ -659,7 +655,8 @@ class BatchCore:
         """Advance every env by one control period (with autoreset, the envs that ended in
         the previous step start new episodes instead); ``action`` flat (B * n_actions,).
         Returns the number of envs that terminated or truncated. A non-finite action raises
-        ``ValueError`` and changes no env (the random draws of this step are spent)."""
+        ``ValueError`` and leaves every env's state as it was; this step's random draws are
+        spent (and with randomization the pending envs' next parameters drawn)."""
         k = self.n_pending
         if self.noise_rows and k < self.num_envs:
             rng.standard_normal(out=self._noise)
