@@ -215,16 +215,6 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
 
 
 @njit(**INLINE)
-def _list_ended(Bo, b0, b1, k, ended_index):
-    """Append the envs b0 <= b < b1 that terminated or truncated to ``ended_index[:k]``;
-    returns the new count (branch-free: every index is written, the count advances on ended)."""
-    for b in range(b0, b1):
-        ended_index[k] = b
-        k += Bo[B_TERM, b] | Bo[B_TRUNC, b]
-    return k
-
-
-@njit(**INLINE)
 def _midspans(W, PM, n, row, b0, b1):
     """W[row, b] += midspan deflection of env b, b0 <= b < b1 (the row starts at 0): the
     sum of :func:`_midspan`, in the same order, one mode at a time."""
@@ -376,9 +366,13 @@ def _reset_envs(A, W, Bo, C, PM, obs, index):
 
 @njit(**INLINE)
 def _close(A, Bo, C, pending):
-    """List the envs that are terminated or truncated in ``pending``; with autoreset (the
-    vector envs) they are the next call's resets. Returns their number."""
-    k = _list_ended(Bo, 0, Bo.shape[1], 0, pending)
+    """List the envs that are terminated or truncated in ``pending`` (ascending; branch-free:
+    every index is written, the count advances on ended); with autoreset (the vector envs)
+    they are the next call's resets. Returns their number."""
+    k = 0
+    for b in range(Bo.shape[1]):
+        pending[k] = b
+        k += Bo[B_TERM, b] | Bo[B_TRUNC, b]
     A[H_NPEND] = k if C[C_AUTORESET] != 0.0 else 0
     return k
 
@@ -509,26 +503,27 @@ class BatchCore:
         C = self._config_vector(horizon)
         rows, size = self.noise_row + self.noise_rows, self.layout.size
         u_rows = 1 if self._omega_range is None else 2
-        sizes = {H_C: len(C), H_W: rows * B, H_BO: -(-N_BOOL * B // 8), H_PENDING: B, H_OBS: -(-B * size // 2),
+        words = _words.py_func
+        sizes = {H_C: len(C), H_W: rows * B, H_BO: words(N_BOOL * B, 8), H_PENDING: B, H_OBS: words(B * size, 2),
                  H_PS: copies * K.PS_SIZE, H_PM: copies * self.n * K.PM_SIZE, H_U: u_rows * B, H_Q1: B,
                  H_RNOISE: self.noise_rows * B, H_LIMITS: 2 * copies, H_TABLE: table.size}
         header = np.zeros(H_SIZE)
         header[[H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE]] = B, self.n, copies, rows, size
         header[[H_U_ROWS, H_NOISE_ROWS, H_NC]] = u_rows, self.noise_rows, len(C)
         header[[H_T0, H_T1, H_T2]] = table.shape
-        offset = -(-H_SIZE // 8) * 8
-        for slot, words in sizes.items():
+        offset = words(H_SIZE, 8) * 8
+        for slot, size_words in sizes.items():
             header[slot] = offset
-            offset += -(-words // 8) * 8
+            offset += words(size_words, 8) * 8
         A = np.zeros(offset)
         A[:H_SIZE] = header
         C_, _, _, _, _, PS, PM = arena_views.py_func(A)
         C_[:] = C
         ps, pm = self.model.packed
         PS[:], PM[:] = ps, pm
-        limits = reset_views.py_func(A, 0)[3]
+        limits, orbit_table = reset_views.py_func(A, 0)[3:]
         limits[0], limits[1] = self.params.torque_limit, self.params.voltage_limit
-        _section.py_func(A, H_TABLE, table.size)[:] = table.ravel()
+        orbit_table[:] = table
         return A
 
     def _bind_views(self) -> None:
