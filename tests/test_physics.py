@@ -503,6 +503,28 @@ def test_advance_equals_rk4_step_bitwise():
         assert np.array_equal(Ys.T, y1) and np.array_equal(tq, tq1)
 
 
+def test_batch_of_several_stack_passes_equals_each_state_alone():
+    """A batch wider than one pass of the integrator's stack scratch (``scratch_columns``,
+    capped by STACK_BYTES) gives every state exactly what it gets when advanced alone, in
+    both modes and with the axial load (the Cholesky path), for a many-mode rod."""
+    from slidercrank_env.physics import kernels
+
+    for axial in (False, True):
+        model = SliderCrankModel(P.paper(n_modes=8, axial_load=axial))
+        width = kernels.scratch_columns.py_func(2 * model.n_dof, 10**6)
+        assert width < kernels.BLOCK  # the cap, not BLOCK, sets the pass width here
+        B = 2 * width + 5
+        rng = np.random.default_rng(31)
+        xi, xd = _random_states(rng, 8, B, q_scale=1e-3)
+        Y = np.hstack([xi, xd])
+        tau, volt = rng.uniform(-1, 1, B), rng.uniform(-1000, 1000, B)
+        for prescribed in (False, True):
+            batch, tq = rk4_step(model, Y, tau, volt, 0.01, 2, prescribed)
+            for b in (0, width - 1, width, 2 * width, B - 1):
+                alone, tq_alone = rk4_step(model, Y[b], tau[b], volt[b], 0.01, 2, prescribed)
+                assert np.array_equal(batch[b], alone) and tq[b] == tq_alone
+
+
 _PLAIN_SCRIPT = r"""
 import json, sys
 import numpy as np

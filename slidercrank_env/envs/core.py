@@ -244,34 +244,34 @@ def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, p
                   torque[lo:hi], work)
 
 
-@njit(**INLINE)
-def _words(count, per_word):
+def _words(count: int, per_word: int) -> int:
     """float64 words that hold ``count`` items of which ``per_word`` fit in a word."""
     return (count + per_word - 1) // per_word
 
 
 @njit(**INLINE)
-def _section(A, slot, size):
-    o = int(A[slot])
-    return A[o:o + size]
-
-
-@njit(**INLINE)
-def arena_views(A):
-    """The arrays of a :class:`BatchCore` arena ``A``: config ``C``, state-major ``W``, flags
-    ``Bo``, the env index list ``pending``, observations ``obs`` and the packed parameters
-    ``PS``, ``PM``, as views of ``A`` (compiled into the kernels; the core calls the same
-    function uncompiled, ``arena_views.py_func``, for its numpy views)."""
-    B, n, copies = int(A[H_B]), int(A[H_NMODES]), int(A[H_COPIES])
-    rows, size = int(A[H_ROWS]), int(A[H_OBS_SIZE])
-    C = _section(A, H_C, int(A[H_NC]))
-    W = _section(A, H_W, rows * B).reshape((rows, B))
-    Bo = _section(A, H_BO, _words(N_BOOL * B, 8)).view(np.bool_)[:N_BOOL * B].reshape((N_BOOL, B))
-    pending = _section(A, H_PENDING, B).view(np.int64)
-    obs = _section(A, H_OBS, _words(B * size, 2)).view(np.float32)[:B * size].reshape((B, size))
-    PS = _section(A, H_PS, copies * K.PS_SIZE).reshape((copies, K.PS_SIZE))
-    PM = _section(A, H_PM, copies * n * K.PM_SIZE).reshape((copies, n, K.PM_SIZE))
+def arena_views(A, B, copies):
+    """The arrays of a :class:`BatchCore` arena ``A`` of B envs and ``copies`` parameter sets
+    (the header's ``H_B``, ``H_COPIES``): config ``C``, state-major ``W``, flags ``Bo``, the env
+    index list ``pending``, observations ``obs`` and the packed parameters ``PS``, ``PM``, as
+    views of ``A``. Compiled into the kernels (the one-env kernel passes the constants 1, 1,
+    so that the compiler drops the loops over the batch); the core calls the same function
+    uncompiled (:func:`numpy_views`) for its numpy views."""
+    n, rows, size = int(A[H_NMODES]), int(A[H_ROWS]), int(A[H_OBS_SIZE])
+    f8 = np.float64
+    C = K.carve(A, int(A[H_C]), (int(A[H_NC]),), f8)
+    W = K.carve(A, int(A[H_W]), (rows, B), f8)
+    Bo = K.carve(A, int(A[H_BO]), (N_BOOL, B), np.bool_)
+    pending = K.carve(A, int(A[H_PENDING]), (B,), np.int64)
+    obs = K.carve(A, int(A[H_OBS]), (B, size), np.float32)
+    PS = K.carve(A, int(A[H_PS]), (copies, K.PS_SIZE), f8)
+    PM = K.carve(A, int(A[H_PM]), (copies, n, K.PM_SIZE), f8)
     return C, W, Bo, pending, obs, PS, PM
+
+
+def numpy_views(A: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`arena_views` of ``A`` as numpy arrays (the function run uncompiled)."""
+    return arena_views.py_func(A, int(A[H_B]), int(A[H_COPIES]))
 
 
 @njit(**INLINE)
@@ -280,12 +280,12 @@ def reset_views(A, k):
     normals ``q1`` (k), first-noise normals (noise rows x k), actuator limits (2 x copies)
     and the steady-orbit table."""
     copies, u_rows, noise_rows = int(A[H_COPIES]), int(A[H_U_ROWS]), int(A[H_NOISE_ROWS])
-    u = _section(A, H_U, u_rows * k).reshape((u_rows, k))
-    q1 = _section(A, H_Q1, k)
-    noise = _section(A, H_RNOISE, noise_rows * k).reshape((noise_rows, k))
-    limits = _section(A, H_LIMITS, 2 * copies).reshape((2, copies))
-    t0, t1, t2 = int(A[H_T0]), int(A[H_T1]), int(A[H_T2])
-    table = _section(A, H_TABLE, t0 * t1 * t2).reshape((t0, t1, t2))
+    f8 = np.float64
+    u = K.carve(A, int(A[H_U]), (u_rows, k), f8)
+    q1 = K.carve(A, int(A[H_Q1]), (k,), f8)
+    noise = K.carve(A, int(A[H_RNOISE]), (noise_rows, k), f8)
+    limits = K.carve(A, int(A[H_LIMITS]), (2, copies), f8)
+    table = K.carve(A, int(A[H_TABLE]), (int(A[H_T0]), int(A[H_T1]), int(A[H_T2])), f8)
     return u, q1, noise, limits, table
 
 
@@ -304,10 +304,9 @@ def _step_envs(W, Bo, C, PS, PM, action, obs):
     n_sub = int(C[C_NSUB])
     prescribed = C[C_PRESCRIBED] != 0.0
     per_env = C[C_PER_ENV] != 0.0
-    cols_owner = np.empty(min(B, K.BLOCK), dtype=np.int64)
-    nan_owner = np.empty(min(B, K.BLOCK))
-    work_owner = K.scratch(base, min(B, K.BLOCK))
-    cols, nan_acc, work = K.unmanaged(cols_owner), K.unmanaged(nan_owner), K.unmanaged_scratch(work_owner)
+    cols = K.stack_empty((min(B, K.BLOCK),), np.int64)
+    nan_acc = K.stack_empty((min(B, K.BLOCK),), np.float64)
+    work = K.scratch(base, K.scratch_columns(base, B))
     for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
         b1 = min(b0 + K.BLOCK, B)
         _command(W, Bo, C, action, b0, b1, base)
@@ -316,9 +315,6 @@ def _step_envs(W, Bo, C, PS, PM, action, obs):
         _observe(W, C, obs, cols[:m], base)
     if C[C_DELAY] > 0.0:
         C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
-    K.keep_alive(cols_owner)
-    K.keep_alive(nan_owner)
-    K.keep_alive(work_owner)
 
 
 @njit(**INLINE)
@@ -415,7 +411,7 @@ def _build_kernels(stamp: int):
                 return -1
         # borrowed from the caller, so views without refcounting are safe (see K.unmanaged)
         A, action = K.unmanaged(A), K.unmanaged(action)
-        C, W, Bo, pending, obs, PS, PM = arena_views(A)
+        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H_B]), int(A[H_COPIES]))
         B = W.shape[1]
         if action.shape[0] != B * int(C[C_NACT]):
             return -2
@@ -427,25 +423,43 @@ def _build_kernels(stamp: int):
         return _close(A, Bo, C, pending)
 
     @njit(**JIT)
+    def step_one(A, action):
+        """:func:`step_kernel` of an arena of one env without autoreset (the single env): the
+        same functions, compiled for a batch of the constant size 1, which leaves straight-line
+        code instead of loops. Returns the step's reward, or NaN (nothing changed) if the
+        action is not finite or has the wrong size (a reward is never NaN)."""
+        stamp  # noqa: B018
+        for k in range(action.shape[0]):
+            if not np.isfinite(action[k]):
+                return np.nan
+        A, action = K.unmanaged(A), K.unmanaged(action)
+        C, W, Bo, pending, obs, PS, PM = arena_views(A, 1, 1)
+        if action.shape[0] != int(C[C_NACT]):
+            return np.nan
+        _step_envs(W, Bo, C, PS, PM, action, obs)
+        _close(A, Bo, C, pending)
+        return W[2 * (int(C[C_NMODES]) + 1) + O_REWARD, 0]
+
+    @njit(**JIT)
     def reset_kernel(A):
         """Start episodes in the envs ``pending[:A[H_NPEND]]`` from the reset inputs drawn into
         the arena ``A``. Returns the number k of envs (of all) still terminated or truncated,
         listed in ``pending[:k]``."""
         stamp  # noqa: B018
         A = K.unmanaged(A)
-        C, W, Bo, pending, obs, PS, PM = arena_views(A)
+        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H_B]), int(A[H_COPIES]))
         _reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
         return _close(A, Bo, C, pending)
 
-    return step_kernel, reset_kernel
+    return step_kernel, step_one, reset_kernel
 
 
-step_kernel, reset_kernel = _build_kernels(_STAMP)
+step_kernel, step_one, reset_kernel = _build_kernels(_STAMP)
 
 
-def raise_bad_action(code: int, action, shape: tuple[int, ...]) -> None:
-    """The error for a negative return code of :func:`step_kernel`."""
-    if code == -2:
+def raise_bad_action(action, shape: tuple[int, ...]) -> None:
+    """The error for an action the kernels rejected (wrong size, or not finite)."""
+    if np.size(action) != math.prod(shape):
         raise ValueError(f"action must have {shape[0]} values, got {np.shape(action)}")
     raise ValueError(f"action must be finite (no NaN or inf), got {action!r}")
 
@@ -503,21 +517,20 @@ class BatchCore:
         C = self._config_vector(horizon)
         rows, size = self.noise_row + self.noise_rows, self.layout.size
         u_rows = 1 if self._omega_range is None else 2
-        words = _words.py_func
-        sizes = {H_C: len(C), H_W: rows * B, H_BO: words(N_BOOL * B, 8), H_PENDING: B, H_OBS: words(B * size, 2),
+        sizes = {H_C: len(C), H_W: rows * B, H_BO: _words(N_BOOL * B, 8), H_PENDING: B, H_OBS: _words(B * size, 2),
                  H_PS: copies * K.PS_SIZE, H_PM: copies * self.n * K.PM_SIZE, H_U: u_rows * B, H_Q1: B,
                  H_RNOISE: self.noise_rows * B, H_LIMITS: 2 * copies, H_TABLE: table.size}
         header = np.zeros(H_SIZE)
         header[[H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE]] = B, self.n, copies, rows, size
         header[[H_U_ROWS, H_NOISE_ROWS, H_NC]] = u_rows, self.noise_rows, len(C)
         header[[H_T0, H_T1, H_T2]] = table.shape
-        offset = words(H_SIZE, 8) * 8
+        offset = _words(H_SIZE, 8) * 8
         for slot, size_words in sizes.items():
             header[slot] = offset
-            offset += words(size_words, 8) * 8
+            offset += _words(size_words, 8) * 8
         A = np.zeros(offset)
         A[:H_SIZE] = header
-        C_, _, _, _, _, PS, PM = arena_views.py_func(A)
+        C_, _, _, _, _, PS, PM = numpy_views(A)
         C_[:] = C
         ps, pm = self.model.packed
         PS[:], PM[:] = ps, pm
@@ -528,13 +541,22 @@ class BatchCore:
 
     def _bind_views(self) -> None:
         """The arena's sections as numpy views (rebuilt after unpickling)."""
-        self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = arena_views.py_func(self.A)
+        self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = numpy_views(self.A)
         self.limits = reset_views.py_func(self.A, 0)[3]
         self.outputs = self.W[:self.info_rows]
         self._noise = self.W[self.noise_row:]
         self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "outputs", "_noise", "_draw_views")
+
+    def output_bytes(self) -> tuple[memoryview, int]:
+        """For a batch of one: a memoryview of the arena's bytes from the first row of ``W``
+        through the flags (``W`` and ``Bo`` are neighbours), and where the flags start in it:
+        ``view.tobytes()`` is a snapshot of a step's outputs in one copy."""
+        if self.num_envs != 1:
+            raise ValueError("output_bytes is for a batch of one env")
+        w0, bo0 = int(self.A[H_W]), int(self.A[H_BO])
+        return memoryview(self.A.view(np.uint8)[8 * w0:8 * bo0 + N_BOOL]), 8 * (bo0 - w0)
 
     def _reset_inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Views of the arena's reset draws for k envs, (u, q1, noise) as :func:`reset_views`
@@ -659,7 +681,7 @@ class BatchCore:
             self._draw_reset_inputs(k, rng)
         ended = step_kernel(self.A, action)
         if ended < 0:
-            raise_bad_action(ended, action, self.action_shape)
+            raise_bad_action(action, self.action_shape)
         if self.autoreset:
             self.n_pending = ended
         return ended

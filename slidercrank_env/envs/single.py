@@ -13,11 +13,13 @@ from ..physics import SliderCrankParams
 from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
-from .core import B_DIV, B_FAIL, B_SAT, B_TERM, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, O_TORQUE, \
-    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_kernel
+from .core import B_DIV, B_FAIL, B_SAT, B_TERM, N_BOOL, O_EFFORT, O_OMREF, O_RATE, O_T, O_TORQUE, \
+    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_one
+from .info import INFO_KEYS, LazyInfo, lazy_info
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 RENDER_MODES = ("human", "rgb_array")
+_LAZY_KEYS = frozenset(INFO_KEYS)
 
 
 def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None:
@@ -34,6 +36,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any):
         self.render_mode = check_render_mode(render_mode)
+        self._human = render_mode == "human"
         cfg = env_config(self._task, **kwargs)
         self._core = core = BatchCore(cfg, self._task == CONSTANT_SPEED, num_envs=1, horizon=None)
         lay = core.layout
@@ -49,20 +52,19 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         """Views into the core's arrays read by ``step`` (rebuilt after unpickling)."""
         core = self._core
         n, base = core.n, core.base
-        self._values = core.W[:core.info_rows, 0]
-        self._flags = core.Bo[:, 0]
+        self._outputs, self._flags_byte = core.output_bytes()
+        self._terminated_byte = self._flags_byte + B_TERM
         self._obs = core.obs[0]
-        self._q = core.W[1:n + 1, 0]
-        self._q_dot = core.W[n + 2:base, 0]
+        self._q_rows, self._q_dot_rows = slice(1, n + 1), slice(n + 2, base)
         self._arena = core.A
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
         self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
-                                                                O_EFFORT, O_RATE, O_OMREF, O_REWARD)))
+                                                                O_EFFORT, O_RATE, O_OMREF)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_values", "_flags", "_obs", "_q", "_q_dot", "_arena", "_noise"):
+        for key in ("_outputs", "_obs", "_arena", "_noise"):
             state.pop(key, None)
         state["_viewer"] = None
         return state
@@ -96,34 +98,39 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._started = True
         if self.render_mode == "human":
             self.render()
-        return self._obs.copy(), self._reward_info(self._values.tolist(), self._flags.tolist())[1]
+        return self._obs.copy(), self._info(self._outputs.tobytes())
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        # the hot path: one compiled call, then a few list look-ups (see envs/core.py)
+        # the hot path: one compiled call, a bytes snapshot of the outputs, a lazy info (envs/info.py)
         a = action
         if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
             a = self._core.flat_action(a, self.action_space.shape)
         if self._noise is not None:
             self._np_random.standard_normal(out=self._noise)
-        code = step_kernel(self._arena, a)
-        if code < 0:
-            raise_bad_action(code, action, self._action_shape)
-        f = self._flags.tolist()
-        if self.render_mode == "human":
+        reward = step_one(self._arena, a)
+        if reward != reward:  # NaN: the kernel rejected the action and changed nothing
+            raise_bad_action(action, self._action_shape)
+        if self._human:
             self.render()
-        reward, info = self._reward_info(self._values.tolist(), f)
-        return self._obs.copy(), reward, f[B_TERM], False, info
+        out = self._outputs.tobytes()
+        return self._obs.copy(), reward, out[self._terminated_byte] == 1, False, lazy_info(_LAZY_KEYS, self._entries, out)
 
-    def _reward_info(self, v: list, f: list) -> tuple[float, dict]:
-        """The step's reward and info dict from the core's output column ``v`` and flags ``f``."""
-        theta, theta_dot, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref, reward = self._pick(v)
-        return reward, {
-            "theta": theta, "theta_dot": theta_dot, "q": self._q.copy(), "q_dot": self._q_dot.copy(),
-            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[B_SAT],
+    def _info(self, out: bytes) -> LazyInfo:
+        """The info of the step whose outputs are the snapshot ``out`` (``core.output_bytes``)."""
+        return lazy_info(_LAZY_KEYS, self._entries, out)
+
+    def _entries(self, out: bytes) -> dict:
+        """The info entries from a step's snapshot ``out``: output column, then flags."""
+        v = np.frombuffer(out, np.float64, count=self._core.info_rows)
+        f = out[self._flags_byte:self._flags_byte + N_BOOL]
+        theta, theta_dot, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref = self._pick(v.tolist())
+        return {
+            "theta": theta, "theta_dot": theta_dot, "q": v[self._q_rows].copy(), "q_dot": v[self._q_dot_rows].copy(),
+            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[B_SAT] == 1,
             "reward_terms": {"vibration": vib, "tracking": track, "effort": effort, "rate": rate},
-            "diverged": f[B_DIV], "failure": f[B_FAIL], "omega_ref": omega_ref,
+            "diverged": f[B_DIV] == 1, "failure": f[B_FAIL] == 1, "omega_ref": omega_ref,
         }
 
     def render(self):

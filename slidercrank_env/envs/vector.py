@@ -16,12 +16,11 @@ from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, B_TRUNC, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, \
     O_TORQUE, O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore
+from .info import INFO_KEYS, TERM_KEYS, lazy_info
 from .single import check_render_mode
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
-INFO_KEYS = ("theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
-             "diverged", "failure", "omega_ref")
-TERM_KEYS = ("vibration", "tracking", "effort", "rate")
+_LAZY_KEYS = frozenset(INFO_KEYS + tuple("_" + k for k in INFO_KEYS))
 
 
 class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
@@ -91,7 +90,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
-        return core.obs.copy(), self._info(core.outputs.copy(), core.Bo.copy())
+        return core.obs.copy(), lazy_info(_LAZY_KEYS, self._info, (core.outputs.copy(), core.Bo.copy()))
 
     def step(self, actions):
         """Step every env. Autoreset ``AutoresetMode.NEXT_STEP``: an env that terminated
@@ -107,12 +106,14 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         core.step(a.ravel(), self._np_random)
         values, flags = core.outputs.copy(), core.Bo.copy()
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
-                self._info(values, flags))
+                lazy_info(_LAZY_KEYS, self._info, (values, flags)))
 
-    def _info(self, v: np.ndarray, f: np.ndarray) -> dict:
+    def _info(self, outputs: tuple[np.ndarray, np.ndarray]) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
         boolean mask ``_key``, here always all True and shared read-only) from fresh
-        copies ``v``, ``f`` of the core's output rows and flags."""
+        copies ``outputs = (v, f)`` of the core's output rows and flags (the entries of the
+        step's :class:`~slidercrank_env.envs.info.LazyInfo`)."""
+        v, f = outputs
         theta, theta_dot, w_mid, t, torque, voltage, omega_ref, vib, track, effort, rate = self._pick_values(v)
         terms = self._terms_template.copy()  # masks in place; assigning keeps the key order
         terms["vibration"], terms["tracking"], terms["effort"], terms["rate"] = vib, track, effort, rate

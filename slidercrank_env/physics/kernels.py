@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic, overload
+from numba.np.arrayobj import populate_array
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
@@ -33,6 +34,7 @@ PM_SIZE = 7
 JIT = dict(cache=True, error_model="numpy", nogil=True)
 INLINE = dict(JIT, inline="always")
 BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
+STACK_BYTES = 128 * 1024  # most stack memory the stage arrays of one pass may take
 
 # rows of the per-stage scratch array T
 (T_C, T_D, T_P, T_DP, T_S, T_CC, T_DD, T_DDD, T_A1, T_A1D, T_Q2, T_Q2D, T_U, T_XT, T_GAM,
@@ -73,6 +75,88 @@ def _use(typingctx, obj):
     def codegen(context, builder, signature, args):
         return context.get_dummy_value()
     return types.none(obj), codegen
+
+
+def stack_empty(shape, dtype):
+    """An uninitialized C-contiguous array of ``shape`` (a tuple) on the stack of the
+    compiled caller, freed when that function returns; plain Python gets ``np.empty``.
+
+    No allocator call (a heap array costs about 20 ns to create and free), and LLVM knows
+    distinct stack arrays do not overlap, so loops over them vectorize as over fresh heap
+    arrays. Call it only outside loops (each call grows the frame) and for small sizes
+    (:data:`STACK_BYTES`); its views carry no reference count, like :func:`unmanaged`."""
+    return np.empty(shape, dtype)
+
+
+def carve(A, offset, shape, dtype):
+    """A C-contiguous ``dtype`` array of ``shape`` viewing the float64 array ``A`` from its
+    word ``offset`` on; no bounds check (the caller's layout guarantees the room), no
+    reference count (the caller keeps ``A`` alive, as with :func:`unmanaged`).
+
+    Compiled, the shape stays the caller's values (a numpy reshape goes through a C helper
+    that hides them from the optimizer), so constant shapes remain constants."""
+    count = int(np.prod(shape))
+    return A[offset:].view(dtype)[:count].reshape(shape)
+
+
+def _is_shape(shape) -> bool:
+    return isinstance(shape, types.UniTuple) and isinstance(shape.dtype, types.Integer)
+
+
+def _c_array(context, builder, arrty, shape_type, shape, data):
+    """The struct of a C-contiguous array ``arrty`` over ``data`` with the dimensions ``shape``."""
+    dims = [context.cast(builder, d, shape_type.dtype, types.intp)
+            for d in cgutils.unpack_tuple(builder, shape, shape_type.count)]
+    itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(arrty.dtype)))
+    strides, step = [], itemsize
+    for d in reversed(dims):
+        strides.insert(0, step)
+        step = builder.mul(step, d)
+    ary = context.make_array(arrty)(context, builder)
+    populate_array(ary, data=data, shape=dims, strides=strides, itemsize=itemsize, meminfo=None)
+    return ary._getvalue()
+
+
+@intrinsic
+def _stack_array(typingctx, shape, dtype):
+    if not (_is_shape(shape) and isinstance(dtype, types.NumberClass)):
+        return None
+    arrty = types.Array(dtype.dtype, shape.count, "C")
+
+    def codegen(context, builder, signature, args):
+        count = context.get_constant(types.intp, 1)
+        for d in cgutils.unpack_tuple(builder, args[0], shape.count):
+            count = builder.mul(count, context.cast(builder, d, shape.dtype, types.intp))
+        data = builder.alloca(context.get_data_type(dtype.dtype), size=count)
+        data.align = 64
+        return _c_array(context, builder, arrty, shape, args[0], data)
+    return arrty(shape, dtype), codegen
+
+
+@intrinsic
+def _carved_array(typingctx, A, offset, shape, dtype):
+    if not (isinstance(A, types.Array) and A.dtype == types.float64 and isinstance(offset, types.Integer)
+            and _is_shape(shape) and isinstance(dtype, types.NumberClass)):
+        return None
+    elem_type = dtype.dtype
+    arrty = types.Array(elem_type, shape.count, "C")
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(A)(context, builder, value=args[0])
+        first = builder.gep(src.data, [context.cast(builder, args[1], offset, types.intp)])
+        data = builder.bitcast(first, context.get_data_type(elem_type).as_pointer())
+        return _c_array(context, builder, arrty, shape, args[2], data)
+    return arrty(A, offset, shape, dtype), codegen
+
+
+@overload(stack_empty, inline="always")
+def _stack_empty_impl(shape, dtype):
+    return lambda shape, dtype: _stack_array(shape, dtype)
+
+
+@overload(carve, inline="always")
+def _carve_impl(A, offset, shape, dtype):
+    return lambda A, offset, shape, dtype: _carved_array(A, offset, shape, dtype)
 
 
 @overload(unmanaged, inline="always")
@@ -313,15 +397,26 @@ def derivative(Y, cs, tau, volt, prescribed, ps, pm, T, M, h, F, acc, dY, dcs):
 
 
 @njit(**INLINE)
+def scratch_columns(W, B):
+    """Columns per pass of :func:`rk4_run` over B states of W = 2N rows: at most
+    :data:`BLOCK`, and few enough that the :func:`scratch` arrays fit in :data:`STACK_BYTES`."""
+    N = W // 2
+    per_column = 8 * (6 * W + 12 + T_SIZE + N * N + 3 * N + 1)
+    return max(1, min(B, BLOCK, STACK_BYTES // per_column))
+
+
+@njit(**INLINE)
 def scratch(W, nb_max):
     """The stage arrays of :func:`rk4_run` for blocks of up to nb_max columns of states
-    with W = 2N rows. Separate allocations on purpose: carving them from one buffer
+    with W = 2N rows, on the caller's stack (:func:`stack_empty`; nb_max from
+    :func:`scratch_columns`). Separate arrays on purpose: carving them from one buffer
     hides from LLVM that they do not overlap and halves the speed of the stage loops."""
     N = W // 2
-    return (np.empty((W, nb_max)), np.empty((2, nb_max)), np.empty((W, nb_max)), np.empty((2, nb_max)),
-            np.empty((4, W, nb_max)), np.empty((4, 2, nb_max)), np.empty((T_SIZE, nb_max)),
-            np.empty((N, N, nb_max)), np.empty((N, nb_max)), np.empty((N, nb_max)), np.empty((N, nb_max)),
-            np.empty(nb_max))
+    f8 = np.float64
+    return (stack_empty((W, nb_max), f8), stack_empty((2, nb_max), f8), stack_empty((W, nb_max), f8),
+            stack_empty((2, nb_max), f8), stack_empty((4, W, nb_max), f8), stack_empty((4, 2, nb_max), f8),
+            stack_empty((T_SIZE, nb_max), f8), stack_empty((N, N, nb_max), f8), stack_empty((N, nb_max), f8),
+            stack_empty((N, nb_max), f8), stack_empty((N, nb_max), f8), stack_empty((nb_max,), f8))
 
 
 @njit(**INLINE)
@@ -331,14 +426,6 @@ def cos_sin(Y, cs, b0, b1):
     for b in range(b0, b1):
         cs[0, b] = np.cos(Y[0, b])
         cs[1, b] = np.sin(Y[0, b])
-
-
-@njit(**INLINE)
-def unmanaged_scratch(work):
-    """:func:`unmanaged` views of the arrays of a :func:`scratch` tuple (keep ``work`` alive)."""
-    y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
-    return (unmanaged(y), unmanaged(cs), unmanaged(yt), unmanaged(ct), unmanaged(k), unmanaged(kc), unmanaged(T),
-            unmanaged(M), unmanaged(h), unmanaged(F), unmanaged(acc), unmanaged(tq))
 
 
 @njit(**JIT)
@@ -352,10 +439,9 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
     B = Y.shape[1]
     cs0 = np.empty((2, B))
     cos_sin(Y, cs0, 0, B)
-    work = scratch(Y.shape[0], min(BLOCK, B))
+    work = scratch(Y.shape[0], scratch_columns(Y.shape[0], B))
     rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed, unmanaged(ps),
-            unmanaged(pm), unmanaged(torque_out), unmanaged_scratch(work))
-    keep_alive(work)
+            unmanaged(pm), unmanaged(torque_out), work)
     keep_alive(cs0)
 
 

@@ -1,0 +1,144 @@
+"""The ``info`` dict of a step, built when it is first read."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+INFO_KEYS = ("theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
+             "diverged", "failure", "omega_ref")
+TERM_KEYS = ("vibration", "tracking", "effort", "rate")
+_MISSING = object()
+
+
+def _filling(name: str):
+    """``dict.<name>``, after the lazy entries are in."""
+    method = getattr(dict, name)
+
+    def call(self, *args, **kwargs):
+        self._fill()
+        return method(self, *args, **kwargs)
+
+    call.__name__ = call.__qualname__ = name
+    call.__doc__ = method.__doc__
+    return call
+
+
+class LazyInfo(dict):
+    """A ``dict`` (subclass) whose entries are computed the first time any of them is read.
+
+    Creating a step's info (thirteen entries, two arrays, a nested dict) takes longer than
+    the step's physics, and most callers never read most steps' info: stable-baselines3,
+    for example, only asks every step whether it holds "episode" or "terminal_observation".
+    So a step returns a LazyInfo holding a snapshot of the step's outputs (copied at step
+    time: later steps do not change it) and the function that turns them into the entries.
+
+    It behaves as the dict it stands for: indexing, ``in``, ``len``, iteration, ``==``,
+    ``repr``, copying, pickling (as a plain dict), ``dict(info)`` and ``{**info}`` all see
+    every entry. Looking up or setting a key that is not one of the lazy keys (the wrappers'
+    "episode", "terminal_observation", "TimeLimit.truncated") does not build them. The one
+    difference: C code that reads a dict's storage without its methods (``PyDict_Next``,
+    e.g. orjson without ``OPT_PASSTHROUGH_SUBCLASS``) sees only the entries built so far;
+    pass it ``dict(info)``.
+    """
+
+    __slots__ = ("_src",)  # (lazy keys, build, its argument) until built, then None
+
+    def __init__(self, *args, **kwargs):  # LazyInfo(...) is a plain dict with nothing lazy
+        dict.__init__(self, *args, **kwargs)
+        self._src = None
+
+    def _fill(self) -> None:
+        src = self._src
+        if src is None:
+            return
+        self._src = None
+        entries = src[1](src[2])
+        earlier = dict.copy(self) if dict.__len__(self) else None
+        if earlier is not None:  # keys set before the build go after the step's own, as in a plain dict
+            dict.clear(self)
+        dict.update(self, entries)
+        if earlier is not None:
+            dict.update(self, earlier)
+
+    def _lazy(self, key) -> bool:
+        """Whether ``key`` is an entry not built yet (builds nothing)."""
+        src = self._src
+        try:
+            return src is not None and key in src[0]
+        except TypeError:  # an unhashable key: dict raises its own error below
+            return False
+
+    def __getitem__(self, key):
+        if self._lazy(key):
+            self._fill()
+        return dict.__getitem__(self, key)
+
+    def get(self, key, default=None):
+        if self._lazy(key):
+            self._fill()
+        return dict.get(self, key, default)
+
+    def __contains__(self, key) -> bool:
+        return self._lazy(key) or dict.__contains__(self, key)
+
+    def __setitem__(self, key, value) -> None:
+        if self._lazy(key):
+            self._fill()
+        dict.__setitem__(self, key, value)
+
+    def __delitem__(self, key) -> None:
+        if self._lazy(key):
+            self._fill()
+        dict.__delitem__(self, key)
+
+    def pop(self, key, default=_MISSING):
+        if self._lazy(key):
+            self._fill()
+        return dict.pop(self, key) if default is _MISSING else dict.pop(self, key, default)
+
+    def setdefault(self, key, default=None):
+        if self._lazy(key):
+            self._fill()
+        return dict.setdefault(self, key, default)
+
+    def __len__(self) -> int:
+        src = self._src
+        return dict.__len__(self) + (len(src[0]) if src is not None else 0)
+
+    def __eq__(self, other) -> bool:
+        self._fill()
+        if isinstance(other, LazyInfo):
+            other._fill()
+        return dict.__eq__(self, other)
+
+    def __ne__(self, other) -> bool:
+        result = self.__eq__(other)
+        return result if result is NotImplemented else not result
+
+    __hash__ = None
+
+    def __reduce__(self):
+        self._fill()
+        return dict, (dict.copy(self),)
+
+    def __reduce_ex__(self, protocol):
+        return self.__reduce__()
+
+    def __repr__(self) -> str:
+        self._fill()
+        return dict.__repr__(self)
+
+    for _name in ("__iter__", "__reversed__", "keys", "values", "items", "copy", "update", "popitem", "clear",
+                  "__or__", "__ror__", "__ior__", "__sizeof__"):
+        locals()[_name] = _filling(_name)
+    del _name
+
+
+_new = dict.__new__
+
+
+def lazy_info(keys: frozenset, build: Callable[[Any], dict], arg: Any) -> LazyInfo:
+    """A :class:`LazyInfo` with the entries ``build(arg)``, whose keys are ``keys``, not built yet."""
+    info = _new(LazyInfo)
+    info._src = (keys, build, arg)
+    return info
