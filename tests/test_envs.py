@@ -194,6 +194,29 @@ def test_non_finite_action_raises_and_changes_nothing(env_id, bad):
         env.step(np.zeros(5, dtype=np.float32))
 
 
+@pytest.mark.parametrize("make", [
+    lambda v: np.array(v, dtype=np.float64),  # numba's dispatcher, float64 kernel
+    lambda v: np.repeat(np.array(v, dtype=np.float32), 2)[::2],  # strided float32: the direct entry
+    lambda v: np.array(v, dtype=">f4"),  # non-native byte order: converted
+    lambda v: list(v),
+])
+def test_every_action_form_steps_like_a_float32_array(make):
+    """The single env calls its float32 kernel directly (no dispatcher) for float32 arrays;
+    every other form takes the checked path; all give the same trajectory."""
+    values = [[0.5, -0.25], [1.5, 0.75], [-0.125, 2.0]]
+    ref, other = gym.make("SliderCrank-v0"), gym.make("SliderCrank-v0")
+    ref.reset(seed=3)
+    other.reset(seed=3)
+    for v in values:
+        r1 = ref.step(np.array(v, dtype=np.float32))
+        r2 = other.step(make(v))
+        assert np.array_equal(r1[0], r2[0]) and r1[1:4] == r2[1:4] and r1[4] == r2[4]
+    with pytest.raises(ValueError, match="shape"):
+        other.step(np.zeros((1, 2), dtype=np.float32))
+    with pytest.raises(ValueError, match="finite"):
+        other.step(np.repeat(np.array([0.0, np.nan], dtype=np.float32), 2)[::2])
+
+
 def test_out_of_range_actions_are_clipped_and_flagged():
     env = gym.make("SliderCrank-v0")
     env.reset(seed=0)

@@ -37,7 +37,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from ..physics import SliderCrankModel, SliderCrankParams
 from ..physics import kernels as K
@@ -455,6 +455,21 @@ def _build_kernels(stamp: int):
 
 
 step_kernel, step_one, reset_kernel = _build_kernels(_STAMP)
+
+
+def step_one_f32():
+    """:func:`step_one` for a float32 action of any layout, as the compiled function itself:
+    called without numba's dispatcher, whose type resolution is a sixth of a single env's
+    step. The caller guarantees the types: a C-contiguous float64 arena and a 1-D float32
+    action (anything else would be misread). Compiled, or loaded from the cache, once."""
+    global _STEP_ONE_F32
+    if _STEP_ONE_F32 is None:
+        entry = step_one.compile(types.float64(types.float64[::1], types.float32[:]))
+        _STEP_ONE_F32 = entry if callable(entry) else step_one  # numba's compile returns the entry point
+    return _STEP_ONE_F32
+
+
+_STEP_ONE_F32 = None
 
 
 def raise_bad_action(action, shape: tuple[int, ...]) -> None:

@@ -34,11 +34,11 @@ class LazyInfo(dict):
 
     It behaves as the dict it stands for: indexing, ``in``, ``len``, iteration, ``==``,
     ``repr``, copying, pickling (as a plain dict), ``dict(info)`` and ``{**info}`` all see
-    every entry. Looking up or setting a key that is not one of the lazy keys (the wrappers'
-    "episode", "terminal_observation", "TimeLimit.truncated") does not build them. The one
-    difference: C code that reads a dict's storage without its methods (``PyDict_Next``,
-    e.g. orjson without ``OPT_PASSTHROUGH_SUBCLASS``) sees only the entries built so far;
-    pass it ``dict(info)``.
+    every entry, as does ``json.dumps``. Looking up or setting a key that is not one of the
+    step's (the wrappers' "episode", "terminal_observation", "TimeLimit.truncated") builds
+    nothing. The one difference: C code that walks a dict's storage without its methods
+    (``PyDict_Next``, e.g. orjson without ``OPT_PASSTHROUGH_SUBCLASS``) sees only the entries
+    built so far (before any read, just "diverged"); pass it ``dict(info)``.
     """
 
     __slots__ = ("_src",)  # (lazy keys, build, its argument) until built, then None
@@ -52,16 +52,16 @@ class LazyInfo(dict):
         if src is None:
             return
         self._src = None
-        entries = src[1](src[2])
-        earlier = dict.copy(self) if dict.__len__(self) else None
-        if earlier is not None:  # keys set before the build go after the step's own, as in a plain dict
-            dict.clear(self)
+        keys, build, arg = src
+        entries = build(arg)
+        # keys set before the build (not the step's own) go after the step's, as in a plain dict
+        earlier = {k: v for k, v in dict.items(self) if k not in keys}
+        dict.clear(self)
         dict.update(self, entries)
-        if earlier is not None:
-            dict.update(self, earlier)
+        dict.update(self, earlier)
 
     def _lazy(self, key) -> bool:
-        """Whether ``key`` is an entry not built yet (builds nothing)."""
+        """Whether ``key`` is one of the step's entries and they are not built yet (builds nothing)."""
         src = self._src
         try:
             return src is not None and key in src[0]
@@ -103,7 +103,9 @@ class LazyInfo(dict):
 
     def __len__(self) -> int:
         src = self._src
-        return dict.__len__(self) + (len(src[0]) if src is not None else 0)
+        if src is None:
+            return dict.__len__(self)
+        return dict.__len__(self) + sum(1 for k in src[0] if not dict.__contains__(self, k))
 
     def __eq__(self, other) -> bool:
         self._fill()
@@ -137,8 +139,14 @@ class LazyInfo(dict):
 _new = dict.__new__
 
 
-def lazy_info(keys: frozenset, build: Callable[[Any], dict], arg: Any) -> LazyInfo:
-    """A :class:`LazyInfo` with the entries ``build(arg)``, whose keys are ``keys``, not built yet."""
+_set = dict.__setitem__
+
+
+def lazy_info(keys: frozenset, build: Callable[[Any], dict], arg: Any, key: str, value: Any) -> LazyInfo:
+    """A :class:`LazyInfo` with the entries ``build(arg)``, whose keys are ``keys``, not built
+    yet, except ``key: value`` (one of them, stored at once so that C code that tests a
+    dict's storage for emptiness, such as ``json.dumps``, goes on to call its methods)."""
     info = _new(LazyInfo)
+    _set(info, key, value)
     info._src = (keys, build, arg)
     return info

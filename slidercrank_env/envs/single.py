@@ -14,12 +14,15 @@ from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, N_BOOL, O_EFFORT, O_OMREF, O_RATE, O_T, O_TORQUE, \
-    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_one
+    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_one, \
+    step_one_f32
 from .info import INFO_KEYS, LazyInfo, lazy_info
 
-_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+_F32 = np.dtype(np.float32)
+_FLOATS = (_F32, np.dtype(np.float64))
 RENDER_MODES = ("human", "rgb_array")
 _LAZY_KEYS = frozenset(INFO_KEYS)
+_new_info, _set_entry = dict.__new__, dict.__setitem__
 
 
 def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None:
@@ -53,18 +56,20 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         core = self._core
         n, base = core.n, core.base
         self._outputs, self._flags_byte = core.output_bytes()
-        self._terminated_byte = self._flags_byte + B_TERM
+        self._terminated_byte, self._diverged_byte = self._flags_byte + B_TERM, self._flags_byte + B_DIV
         self._obs = core.obs[0]
         self._q_rows, self._q_dot_rows = slice(1, n + 1), slice(n + 2, base)
         self._arena = core.A
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
+        self._step_f32 = step_one_f32()
+        self._build_entries = self._entries
         self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
                                                                 O_EFFORT, O_RATE, O_OMREF)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_outputs", "_obs", "_arena", "_noise"):
+        for key in ("_outputs", "_obs", "_arena", "_noise", "_step_f32", "_build_entries"):
             state.pop(key, None)
         state["_viewer"] = None
         return state
@@ -96,7 +101,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             raise ValueError(f"reset takes no options, got {options!r}")
         self._core.reset(np.zeros(1, dtype=np.int64), self.np_random)
         self._started = True
-        if self.render_mode == "human":
+        if self._human:
             self.render()
         return self._obs.copy(), self._info(self._outputs.tobytes())
 
@@ -105,21 +110,28 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             raise RuntimeError("call reset() before step()")
         # the hot path: one compiled call, a bytes snapshot of the outputs, a lazy info (envs/info.py)
         a = action
-        if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
-            a = self._core.flat_action(a, self.action_space.shape)
+        if type(a) is np.ndarray and a.dtype is _F32 and a.shape == self._action_shape:
+            kernel = self._step_f32
+        else:
+            if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
+                a = self._core.flat_action(a, self.action_space.shape)
+            kernel = step_one
         if self._noise is not None:
             self._np_random.standard_normal(out=self._noise)
-        reward = step_one(self._arena, a)
+        reward = kernel(self._arena, a)
         if reward != reward:  # NaN: the kernel rejected the action and changed nothing
             raise_bad_action(action, self._action_shape)
         if self._human:
             self.render()
         out = self._outputs.tobytes()
-        return self._obs.copy(), reward, out[self._terminated_byte] == 1, False, lazy_info(_LAZY_KEYS, self._entries, out)
+        info = _new_info(LazyInfo)  # lazy_info(...) inlined: a call costs 3 % of this step
+        _set_entry(info, "diverged", out[self._diverged_byte] == 1)
+        info._src = (_LAZY_KEYS, self._build_entries, out)
+        return self._obs.copy(), reward, out[self._terminated_byte] == 1, False, info
 
     def _info(self, out: bytes) -> LazyInfo:
         """The info of the step whose outputs are the snapshot ``out`` (``core.output_bytes``)."""
-        return lazy_info(_LAZY_KEYS, self._entries, out)
+        return lazy_info(_LAZY_KEYS, self._entries, out, "diverged", out[self._diverged_byte] == 1)
 
     def _entries(self, out: bytes) -> dict:
         """The info entries from a step's snapshot ``out``: output column, then flags."""
@@ -256,6 +268,30 @@ class SliderCrankEnv(_SliderCrankBase):
     (13 of 20 seeds, after 0.25-1 s). A proportional speed loop, torque action =
     5 (ω_ref − θ̇)/ω_ref, with zero voltage keeps the rod's peak near 25 mm (20 of 20).
 
+    ## Info
+
+    The true physical state and the step's terms (SI), from ``reset`` and every ``step``:
+
+    | Key            | Value                                                     | Unit   |
+    |----------------|-----------------------------------------------------------|--------|
+    | theta          | crank angle θ (not wrapped)                               | rad    |
+    | theta_dot      | crank speed θ̇                                            | rad/s  |
+    | q, q_dot       | modal amplitudes and velocities, arrays (n,)              | m, m/s |
+    | w_mid          | mid-span deflection w(l/2)                                | m      |
+    | t              | time since the episode's start                            | s      |
+    | torque         | motor torque applied over the step                        | N m    |
+    | voltage        | piezo voltage applied over the step                       | V      |
+    | omega_ref      | the episode's reference speed                             | rad/s  |
+    | reward_terms   | dict: "vibration", "tracking", "effort", "rate" (unweighted) | -   |
+    | saturated      | an action was outside the box (clipped)                   | bool   |
+    | failure        | terminated by the deflection bound                        | bool   |
+    | diverged       | terminated by numerical divergence                        | bool   |
+
+    The info is a ``dict`` whose entries are built when it is first read (it holds a copy
+    of the step's outputs, so later steps do not change it): building them costs more than
+    the step itself, and most steps' info is never read. See
+    :class:`~slidercrank_env.envs.info.LazyInfo` (``dict(info)`` gives a plain dict).
+
     ## Arguments
 
     ``gym.make("SliderCrank-v0", **kwargs)``, JSON-able, validated at construction
@@ -375,6 +411,12 @@ class SliderCrankConstantSpeedEnv(_SliderCrankBase):
     or divergence (non-finite state, |q_i| > min(l, 100 r), |q̇_i| > 100 r ω1), with
     ``info["failure"]`` / ``info["diverged"]``; a diverged step returns the last finite
     observation. Truncated at 500 steps (5 s) by the TimeLimit of ``gym.make``.
+
+    ## Info
+
+    The keys of ``SliderCrank-v0``'s info (built on first read), where ``torque`` is the
+    torque that imposes the speed (period mean), ``omega_ref`` the prescribed speed and
+    ``reward_terms["tracking"]`` is 0.
 
     ## Arguments
 

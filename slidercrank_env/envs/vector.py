@@ -90,7 +90,8 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
-        return core.obs.copy(), lazy_info(_LAZY_KEYS, self._info, (core.outputs.copy(), core.Bo.copy()))
+        values, flags = core.outputs.copy(), core.Bo.copy()
+        return core.obs.copy(), lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV])
 
     def step(self, actions):
         """Step every env. Autoreset ``AutoresetMode.NEXT_STEP``: an env that terminated
@@ -106,7 +107,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         core.step(a.ravel(), self._np_random)
         values, flags = core.outputs.copy(), core.Bo.copy()
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
-                lazy_info(_LAZY_KEYS, self._info, (values, flags)))
+                lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV]))
 
     def _info(self, outputs: tuple[np.ndarray, np.ndarray]) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
@@ -157,7 +158,8 @@ class SliderCrankVectorEnv(_SliderCrankVectorBase):
     ## Info
 
     The single env's keys, each an array over envs (``q``, ``q_dot`` of shape
-    (num_envs, n)), with Gymnasium's masks ``_key``.
+    (num_envs, n)), with Gymnasium's masks ``_key``; like the single env's, a dict built
+    when first read (:class:`~slidercrank_env.envs.info.LazyInfo`).
 
     ## Arguments
 
@@ -200,7 +202,7 @@ class SliderCrankConstantSpeedVectorEnv(_SliderCrankVectorBase):
 
     ## Info
 
-    The single env's keys stacked over envs, with masks ``_key``.
+    The single env's keys stacked over envs, with masks ``_key`` (built when first read).
 
     ## Arguments
 
