@@ -176,13 +176,16 @@ def plot(rows: list[dict], path: str) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
     x = np.arange(len(cases))
     ratios = [r["ratio"] for r in cases]
-    ax.bar(x, ratios, color=["tab:green" if r["target"] and r["ratio"] >= r["target"] else "tab:blue" for r in cases])
+    colors = ["tab:blue" if not r["target"] else "tab:green" if r["ratio"] >= r["target"] else "tab:orange"
+              for r in cases]
+    ax.bar(x, ratios, color=colors)
     for i, r in enumerate(cases):
         ax.text(i, r["ratio"] * 1.08, f"{r['ratio']:.2f}x", ha="center", fontsize=8)
         if r["target"]:
             ax.plot([i - 0.4, i + 0.4], [r["target"]] * 2, color="tab:red", lw=2)
     ax.axhline(1.0, color="0.4", lw=0.8, ls="--")
     ax.set_yscale("log")
+    ax.set_ylim(top=1.5 * max(ratios + [r["target"] for r in cases if r["target"]]))
     from matplotlib.ticker import FuncFormatter
 
     def label(v, _pos):
@@ -192,7 +195,8 @@ def plot(rows: list[dict], path: str) -> None:
     ax.set_xticks(x, [r["case"].replace(" (gym.make)", "").replace("SliderCrank", "SC").replace("single ", "single\n")
                       .replace("vector ", "vector\n") for r in cases], fontsize=8)
     ax.set_ylabel("times faster than reference")
-    ax.set_title("slidercrank bench: ratio to Pendulum-v1 / CartPoleVectorEnv (red: target)", fontsize=9)
+    ax.set_title("slidercrank bench: ratio to Pendulum-v1 / CartPoleVectorEnv "
+                 "(red: target; green met, orange missed)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

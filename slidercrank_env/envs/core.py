@@ -7,7 +7,9 @@ consume their random generator identically. A control step is ONE compiled call,
 delay line, advance the physics (``physics.kernels.rk4_steps``, the project's only
 dynamics), then per env the checks, reward terms and observation; with autoreset (the
 vector envs) the envs that ended in the previous step are reset in the same call, from
-random draws the core has written into the arena. No Python or numpy work per env.
+random draws the core has written into the arena. No Python or numpy work per env. The
+single env calls :func:`step_one`, the same functions compiled for a batch of the constant
+size 1 (straight-line code instead of loops over the batch).
 
 Memory layout. The arena ``A`` (float64) starts with a header (``H_*``: counts and the
 offsets of the sections), then holds, each at a multiple of 64 bytes: the configuration ``C``

@@ -38,7 +38,7 @@ class LazyInfo(dict):
     step's (the wrappers' "episode", "terminal_observation", "TimeLimit.truncated") builds
     nothing. The one difference: C code that walks a dict's storage without its methods
     (``PyDict_Next``, e.g. orjson without ``OPT_PASSTHROUGH_SUBCLASS``) sees only the entries
-    built so far (before any read, just "diverged"); pass it ``dict(info)``.
+    built so far (before any read, only the one entry stored at once); pass it ``dict(info)``.
     """
 
     __slots__ = ("_src",)  # (lazy keys, build, its argument) until built, then None
