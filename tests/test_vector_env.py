@@ -3,6 +3,11 @@ autoreset included), Gymnasium's vector conventions, and the SB3 adapter."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -250,3 +255,55 @@ def test_vector_pickle_round_trip_continues_identically_through_autoresets(kwarg
         np.testing.assert_array_equal(r1[4]["q"], r2[4]["q"])
     assert resets > 0  # the continued stretch went through autoresets
     assert clone.unwrapped._core.W.base is not envs.unwrapped._core.W.base
+
+
+_PLAIN_ENV_SCRIPT = r"""
+import json
+import numba
+import numpy as np
+import gymnasium as gym
+import slidercrank_env
+assert numba.config.DISABLE_JIT
+out = {}
+env = gym.make("SliderCrank-v0", obs_noise=0.01, action_delay=1, start="rest")
+obs, _ = env.reset(seed=5)
+rows = [obs.tolist()]
+for a in ([0.3, -0.2], [1.4, 0.6], [-0.5, 0.1]):
+    obs, reward, *_ = env.step(np.array(a, dtype=np.float32))
+    rows.append(obs.tolist() + [reward])
+out["single"] = rows
+venv = gym.make_vec("SliderCrank-v0", num_envs=3, vectorization_mode="vector_entry_point", max_episode_steps=2,
+                     start="rest")
+obs, _ = venv.reset(seed=6)
+rows = [obs.tolist()]
+for _ in range(3):  # through an autoreset
+    obs, reward, *_ = venv.step(np.full((3, 2), 0.25, dtype=np.float32))
+    rows.append(obs.tolist() + [reward.tolist()])
+out["vector"] = rows
+print(json.dumps(out))
+"""
+
+
+def test_envs_run_as_plain_python_like_compiled():
+    """With NUMBA_DISABLE_JIT=1 every kernel, including the intrinsics' Python stand-ins
+    (``carve``: arena views; ``stack_empty``: the stage arrays), runs as plain numpy: the
+    single and the vector env give the compiled trajectories (to an ulp or so of libm)."""
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    run = subprocess.run([sys.executable, "-c", _PLAIN_ENV_SCRIPT], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr
+    plain = json.loads(run.stdout)
+    single = gym.make("SliderCrank-v0", obs_noise=0.01, action_delay=1, start="rest")
+    obs, _ = single.reset(seed=5)
+    np.testing.assert_allclose(obs, plain["single"][0], rtol=1e-6, atol=1e-7)
+    for a, row in zip(([0.3, -0.2], [1.4, 0.6], [-0.5, 0.1]), plain["single"][1:]):
+        obs, reward, *_ = single.step(np.array(a, dtype=np.float32))
+        np.testing.assert_allclose(list(obs) + [reward], row, rtol=1e-6, atol=1e-7)
+    venv = gym.make_vec("SliderCrank-v0", num_envs=3, vectorization_mode="vector_entry_point", max_episode_steps=2,
+                     start="rest")
+    obs, _ = venv.reset(seed=6)
+    np.testing.assert_allclose(obs, plain["vector"][0], rtol=1e-6, atol=1e-7)
+    for row in plain["vector"][1:]:
+        obs, reward, *_ = venv.step(np.full((3, 2), 0.25, dtype=np.float32))
+        np.testing.assert_allclose(obs, row[:3], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(reward, row[3], rtol=1e-9, atol=1e-12)

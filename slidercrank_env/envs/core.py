@@ -271,9 +271,14 @@ def arena_views(A, B, copies):
     return C, W, Bo, pending, obs, PS, PM
 
 
+def _uncompiled(function):
+    """The Python function behind a numba dispatcher (itself under ``NUMBA_DISABLE_JIT``)."""
+    return getattr(function, "py_func", function)
+
+
 def numpy_views(A: np.ndarray) -> tuple[np.ndarray, ...]:
     """:func:`arena_views` of ``A`` as numpy arrays (the function run uncompiled)."""
-    return arena_views.py_func(A, int(A[H_B]), int(A[H_COPIES]))
+    return _uncompiled(arena_views)(A, int(A[H_B]), int(A[H_COPIES]))
 
 
 @njit(**INLINE)
@@ -466,7 +471,8 @@ def step_one_f32():
     action (anything else would be misread). Compiled, or loaded from the cache, once."""
     global _STEP_ONE_F32
     if _STEP_ONE_F32 is None:
-        entry = step_one.compile(types.float64(types.float64[::1], types.float32[:]))
+        compile_for = getattr(step_one, "compile", None)  # None under NUMBA_DISABLE_JIT
+        entry = compile_for(types.float64(types.float64[::1], types.float32[:])) if compile_for else None
         _STEP_ONE_F32 = entry if callable(entry) else step_one  # numba's compile returns the entry point
     return _STEP_ONE_F32
 
@@ -551,7 +557,7 @@ class BatchCore:
         C_[:] = C
         ps, pm = self.model.packed
         PS[:], PM[:] = ps, pm
-        limits, orbit_table = reset_views.py_func(A, 0)[3:]
+        limits, orbit_table = _uncompiled(reset_views)(A, 0)[3:]
         limits[0], limits[1] = self.params.torque_limit, self.params.voltage_limit
         orbit_table[:] = table
         return A
@@ -559,7 +565,7 @@ class BatchCore:
     def _bind_views(self) -> None:
         """The arena's sections as numpy views (rebuilt after unpickling)."""
         self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = numpy_views(self.A)
-        self.limits = reset_views.py_func(self.A, 0)[3]
+        self.limits = _uncompiled(reset_views)(self.A, 0)[3]
         self.outputs = self.W[:self.info_rows]
         self._noise = self.W[self.noise_row:]
         self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -580,7 +586,7 @@ class BatchCore:
         reads them (cached: a vector step builds them for the same few k over and over)."""
         views = self._draw_views.get(k)
         if views is None:
-            views = self._draw_views[k] = reset_views.py_func(self.A, k)[:3]
+            views = self._draw_views[k] = _uncompiled(reset_views)(self.A, k)[:3]
         return views
 
     def __getstate__(self) -> dict:
