@@ -525,6 +525,34 @@ def test_batch_of_several_stack_passes_equals_each_state_alone():
                 assert np.array_equal(batch[b], alone) and tq[b] == tq_alone
 
 
+def test_one_parameter_set_per_column_equals_each_state_with_its_own():
+    """The per-column form of the kernels (the randomized envs: ``ps`` (PS_SIZE, B), ``pm``
+    (n, PM_SIZE, B)) gives every state exactly what the shared form gives it with its own
+    parameters, in both modes, with and without the axial load."""
+    from slidercrank_env.physics import kernels
+    from slidercrank_env.physics.model import pack
+
+    rng = np.random.default_rng(8)
+    for axial in (False, True):
+        base = P.paper(n_modes=2, axial_load=axial, g=9.81)
+        params = [base.replace(EI=base.EI * f, m_s=base.m_s * g, r=base.r * h, zeta=base.zeta * f)
+                  for f, g, h in rng.uniform(0.8, 1.2, (7, 3))]
+        packed = [pack(p) for p in params]
+        ps = np.ascontiguousarray(np.stack([q[0] for q in packed], axis=-1))
+        pm = np.ascontiguousarray(np.stack([q[1] for q in packed], axis=-1))
+        xi, xd = _random_states(rng, 2, 7, q_scale=1e-3)
+        tau, volt = rng.uniform(-1, 1, 7), rng.uniform(-1000, 1000, 7)
+        for prescribed in (False, True):
+            Y = np.ascontiguousarray(np.hstack([xi, xd]).T)
+            tq = np.empty(7)
+            kernels.rk4_steps(Y, tau, volt, 0.01, 3, prescribed, ps, pm, tq)
+            for b, q in enumerate(packed):
+                alone = np.ascontiguousarray(np.hstack([xi[b], xd[b]])[:, None])
+                tq1 = np.empty(1)
+                kernels.rk4_steps(alone, tau[b:b + 1], volt[b:b + 1], 0.01, 3, prescribed, *q, tq1)
+                assert np.array_equal(Y[:, b], alone[:, 0]) and tq[b] == tq1[0]
+
+
 _PLAIN_SCRIPT = r"""
 import json, sys
 import numpy as np

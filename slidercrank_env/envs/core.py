@@ -153,10 +153,10 @@ def _observe(W, C, obs, cols, base):
 
 @njit(**INLINE)
 def _midspan(W, PM, b, n):
-    p = b if PM.shape[0] > 1 else 0
+    p = b if PM.shape[2] > 1 else 0
     w = 0.0
     for i in range(n):
-        w += PM[p, i, K.PM_MID] * W[1 + i, b]
+        w += PM[i, K.PM_MID, p] * W[1 + i, b]
     return w
 
 
@@ -220,30 +220,28 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
 def _midspans(W, PM, n, row, b0, b1):
     """W[row, b] += midspan deflection of env b, b0 <= b < b1 (the row starts at 0): the
     sum of :func:`_midspan`, in the same order, one mode at a time."""
-    per_env = PM.shape[0] > 1
+    per_env = PM.shape[2] > 1
     for i in range(n):
         if per_env:
             for b in range(b0, b1):
-                W[row, b] += PM[b, i, K.PM_MID] * W[1 + i, b]
+                W[row, b] += PM[i, K.PM_MID, b] * W[1 + i, b]
         else:
-            c = PM[0, i, K.PM_MID]
+            c = PM[i, K.PM_MID, 0]
             for b in range(b0, b1):
                 W[row, b] += c * W[1 + i, b]
 
 
 @njit(**INLINE)
 def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work):
-    """Physics of the envs b0 <= b < b1: one RK4 call on the block, or with per-env
-    parameters (randomized) one single-column call per env, all on the stage arrays
-    ``work`` (:func:`~slidercrank_env.physics.kernels.scratch`). One call site of the
-    inlined integrator, so that it is compiled once per kernel."""
-    n_calls = b1 - b0 if per_env else 1
-    for c in range(n_calls):
-        lo = b0 + c if per_env else b0
-        hi = lo + 1 if per_env else b1
-        p = lo if per_env else 0
-        K.rk4_run(Y[:, lo:hi], cs0[:, lo:hi], tau[lo:hi], volt[lo:hi], dt, n_sub, prescribed, PS[p], PM[p],
-                  torque[lo:hi], work)
+    """Physics of the envs b0 <= b < b1 in one RK4 call on the stage arrays ``work``
+    (:func:`~slidercrank_env.physics.kernels.scratch`), with the parameters shared
+    (``PS[:, 0]``) or, randomized, one set per env (columns ``b0:b1``)."""
+    if per_env:
+        K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[:, b0:b1],
+                  PM[:, :, b0:b1], torque[b0:b1], work)
+    else:
+        K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[:, 0],
+                  PM[:, :, 0], torque[b0:b1], work)
 
 
 def _words(count: int, per_word: int) -> int:
@@ -266,8 +264,8 @@ def arena_views(A, B, copies):
     Bo = K.carve(A, int(A[H_BO]), (N_BOOL, B), np.bool_)
     pending = K.carve(A, int(A[H_PENDING]), (B,), np.int64)
     obs = K.carve(A, int(A[H_OBS]), (B, size), np.float32)
-    PS = K.carve(A, int(A[H_PS]), (copies, K.PS_SIZE), f8)
-    PM = K.carve(A, int(A[H_PM]), (copies, n, K.PM_SIZE), f8)
+    PS = K.carve(A, int(A[H_PS]), (K.PS_SIZE, copies), f8)
+    PM = K.carve(A, int(A[H_PM]), (n, K.PM_SIZE, copies), f8)
     return C, W, Bo, pending, obs, PS, PM
 
 
@@ -556,7 +554,7 @@ class BatchCore:
         C_, _, _, _, _, PS, PM = numpy_views(A)
         C_[:] = C
         ps, pm = self.model.packed
-        PS[:], PM[:] = ps, pm
+        PS[:], PM[:] = ps[:, None], pm[:, :, None]
         limits, orbit_table = _uncompiled(reset_views)(A, 0)[3:]
         limits[0], limits[1] = self.params.torque_limit, self.params.voltage_limit
         orbit_table[:] = table
@@ -687,7 +685,7 @@ class BatchCore:
 
     def _set_episode_params(self, b: int) -> None:
         q = self.episode_params(b)
-        self.PS[b], self.PM[b] = pack(q)
+        self.PS[:, b], self.PM[:, :, b] = pack(q)
         self.limits[:, b] = q.torque_limit, q.voltage_limit
 
     # ----- step ------------------------------------------------------------------

@@ -15,7 +15,9 @@ a point mass at x_B(theta, q); it adds m_s X X^T to M and m_s X (xi_dot^T H xi_d
 X and H being the gradient and Hessian of x_B.
 
 Packed parameters: ``ps`` (scalars, ``PS_*``) and ``pm`` (one row per mode, ``PM_*``), built
-by :func:`slidercrank_env.physics.model.pack`.
+by :func:`slidercrank_env.physics.model.pack`, shared by the batch; or one set per column,
+``ps`` (``PS_SIZE``, B) and ``pm`` (n, ``PM_SIZE``, B), read through :func:`par` and
+:func:`mode_par` (numba compiles each form for itself).
 """
 
 from __future__ import annotations
@@ -170,26 +172,71 @@ def _keep_alive_impl(obj):
     return lambda obj: _use(obj)
 
 
+def par(ps, k, b):
+    """Scalar parameter k of batch column b: ``ps[k]`` when the batch shares one parameter
+    set (``ps`` 1-D, ``PS_SIZE``), ``ps[k, b]`` with one set per column (2-D, ``PS_SIZE`` x B).
+    Compiled, the choice is made by the array's type, so the shared case keeps its code."""
+    return ps[k] if ps.ndim == 1 else ps[k, b]
+
+
+def mode_par(pm, i, k, b):
+    """Mode-i parameter k of column b: ``pm[i, k]`` (shared, n x ``PM_SIZE``) or ``pm[i, k, b]``
+    (per column, n x ``PM_SIZE`` x B)."""
+    return pm[i, k] if pm.ndim == 2 else pm[i, k, b]
+
+
+def ps_columns(ps, b0, b1):
+    """The scalar parameters of columns b0 <= b < b1: ``ps`` if shared, else ``ps[:, b0:b1]``."""
+    return ps if ps.ndim == 1 else ps[:, b0:b1]
+
+
+def pm_columns(pm, b0, b1):
+    """The mode parameters of columns b0 <= b < b1: ``pm`` if shared, else ``pm[:, :, b0:b1]``."""
+    return pm if pm.ndim == 2 else pm[:, :, b0:b1]
+
+
+@overload(par, inline="always")
+def _par_impl(ps, k, b):
+    if ps.ndim == 1:
+        return lambda ps, k, b: ps[k]
+    return lambda ps, k, b: ps[k, b]
+
+
+@overload(mode_par, inline="always")
+def _mode_par_impl(pm, i, k, b):
+    if pm.ndim == 2:
+        return lambda pm, i, k, b: pm[i, k]
+    return lambda pm, i, k, b: pm[i, k, b]
+
+
+@overload(ps_columns, inline="always")
+def _ps_columns_impl(ps, b0, b1):
+    if ps.ndim == 1:
+        return lambda ps, b0, b1: ps
+    return lambda ps, b0, b1: ps[:, b0:b1]
+
+
+@overload(pm_columns, inline="always")
+def _pm_columns_impl(pm, b0, b1):
+    if pm.ndim == 2:
+        return lambda pm, b0, b1: pm
+    return lambda pm, b0, b1: pm[:, :, b0:b1]
+
+
 @njit(**INLINE)
 def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
     """Fill M (N, N, B) and h (N, B) of M xi_dd + h = Q for the states Y (2N, B).
 
-    cos/sin(theta) come in as cth, sth (B,); h holds velocity terms, stiffness and gravity."""
+    cos/sin(theta) come in as cth, sth (B,); h holds velocity terms, stiffness and gravity.
+    Parameters shared by the batch or one set per column (:func:`par`, :func:`mode_par`);
+    the axial-load switch is the same for every column."""
     n = pm.shape[0]
     N = n + 1
     B = Y.shape[1]
-    r = ps[PS_R]
-    l = ps[PS_L]
-    lam = ps[PS_LAM]
-    rhoA = ps[PS_RHOA]
-    m = ps[PS_MMODE]
-    ms = ps[PS_MS]
-    g = ps[PS_G]
-    axial = ps[PS_AXIAL] != 0.0
-    l2 = l * l
-    l3 = l2 * l
-    lam2 = lam * lam
+    axial = par(ps, PS_AXIAL, 0) != 0.0
     for b in range(B):
+        lam = par(ps, PS_LAM, b)
+        lam2 = lam * lam
         S = lam * sth[b]
         C = np.sqrt(1.0 - S * S)
         D = 1.0 / C
@@ -208,9 +255,9 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         T[T_Q2D, b] = 0.0
         T[T_U, b] = 0.0
     for i in range(n):
-        a = pm[i, PM_A]
-        kap = pm[i, PM_KAPPA] if axial else 0.0
         for b in range(B):
+            a = mode_par(pm, i, PM_A, b)
+            kap = mode_par(pm, i, PM_KAPPA, b) if axial else 0.0
             qi = Y[1 + i, b]
             qdi = Y[N + 1 + i, b]
             T[T_A1, b] += a * qi
@@ -219,6 +266,11 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
             T[T_Q2D, b] += qi * qdi
             T[T_U, b] += kap * qi * qi
     for b in range(B):
+        r = par(ps, PS_R, b)
+        l = par(ps, PS_L, b)
+        rhoA = par(ps, PS_RHOA, b)
+        l2 = l * l
+        l3 = l2 * l
         p = T[T_P, b]
         dp = T[T_DP, b]
         s = T[T_S, b]
@@ -231,8 +283,8 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         A1 = T[T_A1, b]
         Q2 = T[T_Q2, b]
         # rod
-        Mtt = ps[PS_IC] + rhoA * (r * r * l + p * p * l3 / 3.0 - r * c * p * l2
-                                  + 0.5 * p * p * l * Q2 - 2.0 * p * r * s * A1)
+        Mtt = par(ps, PS_IC, b) + rhoA * (r * r * l + p * p * l3 / 3.0 - r * c * p * l2
+                                          + 0.5 * p * p * l * Q2 - 2.0 * p * r * s * A1)
         dMtt = rhoA * (2.0 * p * dp * l3 / 3.0 - r * l2 * (c * dp - s * (1.0 + p) * p)
                        + p * dp * l * Q2 - 2.0 * r * A1 * (dp * s + p * c * (1.0 + p)))
         ht = 0.5 * dMtt * thd2 + thd * rhoA * (p * p * l * T[T_Q2D, b] - 2.0 * p * r * s * T[T_A1D, b])
@@ -240,22 +292,27 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         Xt = -r * s * D - u * dD
         T[T_XT, b] = Xt
         T[T_GAM, b] = (-r * (c * (1.0 + p) * D + s * dD) - u * T[T_DDD, b]) * thd2
-        M[0, 0, b] = Mtt + ms * Xt * Xt
+        M[0, 0, b] = Mtt + par(ps, PS_MS, b) * Xt * Xt
         # gravity: U_g = g [m_c r_c sin(theta) + rho_A (r l sin(theta) / 2 + C A1)]
-        h[0, b] = ht + g * (ps[PS_MCRC] * cth[b] + rhoA * (0.5 * r * l * cth[b] - lam * sth[b] * p * A1))
+        h[0, b] = ht + par(ps, PS_G, b) * (par(ps, PS_MCRC, b) * cth[b]
+                                           + rhoA * (0.5 * r * l * cth[b] - par(ps, PS_LAM, b) * sth[b] * p * A1))
     if axial:
         for i in range(n):
-            k2 = 2.0 * pm[i, PM_KAPPA]
             for b in range(B):
+                k2 = 2.0 * mode_par(pm, i, PM_KAPPA, b)
                 qdi = Y[N + 1 + i, b]
                 T[T_GAM, b] -= 2.0 * Y[N, b] * k2 * Y[1 + i, b] * T[T_DD, b] * qdi + k2 * T[T_D, b] * qdi * qdi
     for b in range(B):
-        h[0, b] += ms * T[T_XT, b] * T[T_GAM, b]
+        h[0, b] += par(ps, PS_MS, b) * T[T_XT, b] * T[T_GAM, b]
     for i in range(n):
-        a = pm[i, PM_A]
-        bb = pm[i, PM_B]
-        stiff = m * pm[i, PM_OMEGA] * pm[i, PM_OMEGA]
         for b in range(B):
+            r = par(ps, PS_R, b)
+            l = par(ps, PS_L, b)
+            rhoA = par(ps, PS_RHOA, b)
+            a = mode_par(pm, i, PM_A, b)
+            bb = mode_par(pm, i, PM_B, b)
+            omega = mode_par(pm, i, PM_OMEGA, b)
+            stiff = par(ps, PS_MMODE, b) * omega * omega
             p = T[T_P, b]
             s = T[T_S, b]
             thd = Y[N, b]
@@ -265,23 +322,25 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
             dMtt_dqi = rhoA * (p * p * l * qi - 2.0 * p * r * s * a)
             M[0, i + 1, b] = M0i
             M[i + 1, 0, b] = M0i
-            h[i + 1, b] = (dMti - 0.5 * dMtt_dqi) * thd * thd + stiff * qi + g * rhoA * T[T_C, b] * a
+            h[i + 1, b] = (dMti - 0.5 * dMtt_dqi) * thd * thd + stiff * qi + par(ps, PS_G, b) * rhoA * T[T_C, b] * a
         for j in range(n):
-            diag = m if i == j else 0.0
             for b in range(B):
-                M[i + 1, j + 1, b] = diag
+                M[i + 1, j + 1, b] = par(ps, PS_MMODE, b) if i == j else 0.0
     if axial:
         for i in range(n):
-            k2i = 2.0 * pm[i, PM_KAPPA]
             for b in range(B):
+                ms = par(ps, PS_MS, b)
+                k2i = 2.0 * mode_par(pm, i, PM_KAPPA, b)
                 Xi = -k2i * Y[1 + i, b] * T[T_D, b]
                 M[0, i + 1, b] += ms * T[T_XT, b] * Xi
                 M[i + 1, 0, b] = M[0, i + 1, b]
                 h[i + 1, b] += ms * Xi * T[T_GAM, b]
             for j in range(n):
-                k2j = 2.0 * pm[j, PM_KAPPA]
                 for b in range(B):
-                    M[i + 1, j + 1, b] += ms * k2i * k2j * Y[1 + i, b] * Y[1 + j, b] * T[T_D, b] * T[T_D, b]
+                    k2i = 2.0 * mode_par(pm, i, PM_KAPPA, b)
+                    k2j = 2.0 * mode_par(pm, j, PM_KAPPA, b)
+                    M[i + 1, j + 1, b] += (par(ps, PS_MS, b) * k2i * k2j * Y[1 + i, b] * Y[1 + j, b]
+                                           * T[T_D, b] * T[T_D, b])
 
 
 @njit(**INLINE)
@@ -289,15 +348,12 @@ def net_forces(Y, tau, volt, ps, pm, h, F):
     """F = Q - h, with Q = [tau - c_theta theta_dot, gain_i V - 2 zeta_i omega_i m q_dot_i]."""
     n = pm.shape[0]
     N = n + 1
-    m = ps[PS_MMODE]
-    cth = ps[PS_CTH]
     for b in range(Y.shape[1]):
-        F[0, b] = tau[b] - cth * Y[N, b] - h[0, b]
+        F[0, b] = tau[b] - par(ps, PS_CTH, b) * Y[N, b] - h[0, b]
     for i in range(n):
-        gain = pm[i, PM_GAIN]
-        damp = 2.0 * pm[i, PM_ZETA] * pm[i, PM_OMEGA] * m
         for b in range(Y.shape[1]):
-            F[i + 1, b] = gain * volt[b] - damp * Y[N + 1 + i, b] - h[i + 1, b]
+            damp = 2.0 * mode_par(pm, i, PM_ZETA, b) * mode_par(pm, i, PM_OMEGA, b) * par(ps, PS_MMODE, b)
+            F[i + 1, b] = mode_par(pm, i, PM_GAIN, b) * volt[b] - damp * Y[N + 1 + i, b] - h[i + 1, b]
 
 
 @njit(**INLINE)
@@ -366,13 +422,13 @@ def accelerations(cth, sth, Y, tau, volt, prescribed, ps, pm, T, M, h, F, acc):
     net_forces(Y, tau, volt, ps, pm, h, F)
     N = M.shape[0]
     B = Y.shape[1]
-    if ps[PS_AXIAL] == 0.0:
+    if par(ps, PS_AXIAL, 0) == 0.0:
         arrow_solve(M, F, prescribed, T, acc)
     else:
         cholesky_solve(M, F, 1 if prescribed else 0, acc)
     if prescribed:
         for b in range(B):
-            acc[0, b] = h[0, b] + ps[PS_CTH] * Y[N, b]
+            acc[0, b] = h[0, b] + par(ps, PS_CTH, b) * Y[N, b]
         for i in range(1, N):
             for b in range(B):
                 acc[0, b] += M[0, i, b] * acc[i, b]
@@ -449,8 +505,8 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
 def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
     """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
     states (the environments keep them from the observation) on caller-made ``work`` =
-    :func:`scratch` (W, nb_max): lets a caller that advances many single-column batches
-    (one parameter set per env, the randomized envs) allocate once per control step."""
+    :func:`scratch` (W, nb_max). ``ps``, ``pm`` are shared by the batch (1-D, 2-D) or hold one
+    parameter set per column (``PS_SIZE`` x B, n x ``PM_SIZE`` x B: the randomized envs)."""
     W, Btot = Y.shape
     hs = dt / n_sub
     y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
@@ -463,6 +519,7 @@ def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
         kcv = kc[:, :, :nb]
         tauv = tau[b0:b0 + nb]
         voltv = volt[b0:b0 + nb]
+        psv, pmv = ps_columns(ps, b0, b0 + nb), pm_columns(pm, b0, b0 + nb)
         for j in range(W):
             for b in range(nb):
                 yv[j, b] = Y[j, b0 + b]
@@ -482,7 +539,7 @@ def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
                         for b in range(nb):
                             ctv[j, b] = csv[j, b] + f * kcv[st - 1, j, b]
                     ys, cs_s = ytv, ctv
-                derivative(ys, cs_s, tauv, voltv, prescribed, ps, pm, Tv, Mv, hv, Fv, accv, kv[st], kcv[st])
+                derivative(ys, cs_s, tauv, voltv, prescribed, psv, pmv, Tv, Mv, hv, Fv, accv, kv[st], kcv[st])
                 if prescribed:
                     wgt = 1.0 if (st == 0 or st == 3) else 2.0
                     for b in range(nb):
