@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 from numba import njit, types
+from numba.extending import overload
 
 from ..physics import SliderCrankModel, SliderCrankParams
 from ..physics import kernels as K
@@ -64,9 +65,9 @@ B_TERM, B_TRUNC, B_SAT, B_DIV, B_FAIL = range(5)
 N_BOOL = 5
 # configuration vector
 (C_DT, C_NSUB, C_PRESCRIBED, C_BOUND, C_NACT, C_NMODES, C_DELAY, C_POS, C_HORIZON, C_WSCALE, C_WFAIL,
- C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_PER_ENV, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
- C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI, C_AUTORESET, C_AT_SPEED, C_SIGMA, C_OMEGA_A, C_OMEGA_B) = range(30)
-C_FIXED = 30
+ C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
+ C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI, C_AUTORESET, C_AT_SPEED, C_SIGMA, C_OMEGA_A, C_OMEGA_B) = range(29)
+C_FIXED = 29
 # arena header: float64 slots holding counts and the offsets (in float64 words) of the sections
 (H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE, H_NPEND, H_U_ROWS, H_NOISE_ROWS, H_T0, H_T1, H_T2,
  H_NC, H_C, H_W, H_BO, H_PENDING, H_OBS, H_PS, H_PM, H_U, H_Q1, H_RNOISE, H_LIMITS, H_TABLE) = range(24)
@@ -161,7 +162,7 @@ def _midspan(W, PM, b, n):
 
 
 @njit(**INLINE)
-def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
+def _evaluate(W, Bo, C, pm, n, base, b0, b1, cols, nan_acc):
     """After the physics, for the envs b0 <= b < b1: step count and time, the failure and
     divergence checks, reward terms, reward and truncation. Writes the indices of the envs
     that did not diverge (whose observation is to be updated) into ``cols``; returns their
@@ -191,7 +192,7 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
     for i in range(n):
         for b in range(b0, b1):
             Bo[B_DIV, b] = Bo[B_DIV, b] | (abs(W[1 + i, b]) > q_max) | (abs(W[N + 1 + i, b]) > qd_max)
-    _midspans(W, PM, n, r_mid, b0, b1)
+    _midspans(W, pm, n, r_mid, b0, b1)
     for b in range(b0, b1):
         steps = W[r_steps, b]
         w_mid = W[r_mid, b]
@@ -217,31 +218,38 @@ def _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc):
 
 
 @njit(**INLINE)
-def _midspans(W, PM, n, row, b0, b1):
+def _midspans(W, pm, n, row, b0, b1):
     """W[row, b] += midspan deflection of env b, b0 <= b < b1 (the row starts at 0): the
-    sum of :func:`_midspan`, in the same order, one mode at a time."""
-    per_env = PM.shape[2] > 1
+    sum of :func:`_midspan`, in the same order, one mode at a time (``pm`` as in
+    :func:`_batch_params`)."""
     for i in range(n):
-        if per_env:
-            for b in range(b0, b1):
-                W[row, b] += PM[i, K.PM_MID, b] * W[1 + i, b]
-        else:
-            c = PM[i, K.PM_MID, 0]
-            for b in range(b0, b1):
-                W[row, b] += c * W[1 + i, b]
+        for b in range(b0, b1):
+            W[row, b] += K.mode_par(pm, i, K.PM_MID, b) * W[1 + i, b]
 
 
 @njit(**INLINE)
-def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work):
+def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, work):
     """Physics of the envs b0 <= b < b1 in one RK4 call on the stage arrays ``work``
-    (:func:`~slidercrank_env.physics.kernels.scratch`), with the parameters shared
-    (``PS[:, 0]``) or, randomized, one set per env (columns ``b0:b1``)."""
-    if per_env:
-        K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[:, b0:b1],
-                  PM[:, :, b0:b1], torque[b0:b1], work)
-    else:
-        K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed, PS[:, 0],
-                  PM[:, :, 0], torque[b0:b1], work)
+    (:func:`~slidercrank_env.physics.kernels.scratch`), the parameters shared or one set
+    per env (:func:`_batch_params`)."""
+    K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed,
+              K.ps_columns(ps, b0, b1), K.pm_columns(pm, b0, b1), torque[b0:b1], work)
+
+
+def _batch_params(PS, PM, per_env):
+    """The arena's parameters as the physics kernels take them: with ``per_env`` (the
+    randomized envs) all of them, one set per env (``PS`` (PS_SIZE, B), ``PM`` (n, PM_SIZE, B)),
+    else the one shared set (``PS[:, 0]``, ``PM[:, :, 0]``). Compiled, ``per_env`` must be a
+    constant: each kernel is built for one of the two forms (:func:`_build_step_kernels`)."""
+    return (PS, PM) if per_env else (PS[:, 0], PM[:, :, 0])
+
+
+@overload(_batch_params, inline="always")
+def _batch_params_impl(PS, PM, per_env):
+    if isinstance(per_env, types.BooleanLiteral):
+        if per_env.literal_value:
+            return lambda PS, PM, per_env: (PS, PM)
+        return lambda PS, PM, per_env: (PS[:, 0], PM[:, :, 0])
 
 
 def _words(count: int, per_word: int) -> int:
@@ -295,8 +303,9 @@ def reset_views(A, k):
 
 
 @njit(**INLINE)
-def _step_envs(W, Bo, C, PS, PM, action, obs):
-    """Command, physics, checks, reward and observation of every env, block by block."""
+def _step_envs(W, Bo, C, ps, pm, action, obs):
+    """Command, physics, checks, reward and observation of every env, block by block
+    (``ps``, ``pm``: :func:`_batch_params`)."""
     B = W.shape[1]
     n = int(C[C_NMODES])
     base = 2 * (n + 1)
@@ -308,15 +317,14 @@ def _step_envs(W, Bo, C, PS, PM, action, obs):
     dt = C[C_DT]
     n_sub = int(C[C_NSUB])
     prescribed = C[C_PRESCRIBED] != 0.0
-    per_env = C[C_PER_ENV] != 0.0
     cols = K.stack_empty((min(B, K.BLOCK),), np.int64)
     nan_acc = K.stack_empty((min(B, K.BLOCK),), np.float64)
     work = K.scratch(base, K.scratch_columns(base, B))
     for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
         b1 = min(b0 + K.BLOCK, B)
         _command(W, Bo, C, action, b0, b1, base)
-        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, PS, PM, torque, b0, b1, per_env, work)
-        m = _evaluate(W, Bo, C, PM, n, base, b0, b1, cols, nan_acc)
+        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, work)
+        m = _evaluate(W, Bo, C, pm, n, base, b0, b1, cols, nan_acc)
         _observe(W, C, obs, cols[:m], base)
     if C[C_DELAY] > 0.0:
         C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
@@ -384,9 +392,9 @@ def _build_array_kernels(stamp: int):
     # LLVM sees them all derived from one buffer, it cannot keep them apart, a third of the
     # loops stay scalar and a step at N = 64 or 1024 takes 1.6-1.8x as long (measured).
     @njit(**JIT)
-    def step_arrays(W, Bo, C, PS, PM, action, obs):
+    def step_arrays(W, Bo, C, ps, pm, action, obs):
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
-        _step_envs(W, Bo, C, PS, PM, action, obs)
+        _step_envs(W, Bo, C, ps, pm, action, obs)
 
     @njit(**JIT)
     def reset_arrays(A, W, Bo, C, PM, obs, index):
@@ -402,7 +410,11 @@ _STAMP = _dependency_stamp()
 _step_arrays, _reset_arrays = _build_array_kernels(_STAMP)
 
 
-def _build_kernels(stamp: int):
+def _build_step_kernels(stamp: int, per_env: bool):
+    """The step kernels for arenas whose parameters are shared (``per_env`` False) or one
+    set per env (the randomized envs): built, and compiled on first use, for one form each,
+    so that envs without randomization never compile the per-env form."""
+
     @njit(**JIT)
     def step_kernel(A, action):
         """One control step of the arena ``A`` of a :class:`BatchCore`: first every env is
@@ -422,7 +434,8 @@ def _build_kernels(stamp: int):
             return -2
         n_pending = int(A[H_NPEND])
         if n_pending < B:
-            _step_arrays(W, Bo, C, PS, PM, action, obs)
+            ps, pm = _batch_params(PS, PM, per_env)
+            _step_arrays(W, Bo, C, ps, pm, action, obs)
         if n_pending > 0:
             _reset_arrays(A, W, Bo, C, PM, obs, pending[:n_pending])
         return _close(A, Bo, C, pending)
@@ -441,10 +454,15 @@ def _build_kernels(stamp: int):
         C, W, Bo, pending, obs, PS, PM = arena_views(A, 1, 1)
         if action.shape[0] != int(C[C_NACT]):
             return np.nan
-        _step_envs(W, Bo, C, PS, PM, action, obs)
+        ps, pm = _batch_params(PS, PM, per_env)
+        _step_envs(W, Bo, C, ps, pm, action, obs)
         _close(A, Bo, C, pending)
         return W[2 * (int(C[C_NMODES]) + 1) + O_REWARD, 0]
 
+    return step_kernel, step_one
+
+
+def _build_reset_kernel(stamp: int):
     @njit(**JIT)
     def reset_kernel(A):
         """Start episodes in the envs ``pending[:A[H_NPEND]]`` from the reset inputs drawn into
@@ -456,26 +474,36 @@ def _build_kernels(stamp: int):
         _reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
         return _close(A, Bo, C, pending)
 
-    return step_kernel, step_one, reset_kernel
+    return reset_kernel
 
 
-step_kernel, step_one, reset_kernel = _build_kernels(_STAMP)
+step_kernel, step_one = _build_step_kernels(_STAMP, False)
+step_kernel_per_env, step_one_per_env = _build_step_kernels(_STAMP, True)
+reset_kernel = _build_reset_kernel(_STAMP)
 
 
-def step_one_f32():
-    """:func:`step_one` for a float32 action of any layout, as the compiled function itself:
-    called without numba's dispatcher, whose type resolution is a sixth of a single env's
-    step. The caller guarantees the types: a C-contiguous float64 arena and a 1-D float32
-    action (anything else would be misread). Compiled, or loaded from the cache, once."""
-    global _STEP_ONE_F32
-    if _STEP_ONE_F32 is None:
-        compile_for = getattr(step_one, "compile", None)  # None under NUMBA_DISABLE_JIT
+def step_kernels(per_env: bool):
+    """(:func:`step_kernel`, :func:`step_one`) for arenas with one parameter set per env
+    (``per_env``, the randomized envs) or a shared one."""
+    return (step_kernel_per_env, step_one_per_env) if per_env else (step_kernel, step_one)
+
+
+def step_one_f32(per_env: bool):
+    """:func:`step_one` (of :func:`step_kernels`) for a float32 action of any layout, as the
+    compiled function itself: called without numba's dispatcher, whose type resolution is a
+    sixth of a single env's step. The caller guarantees the types: a C-contiguous float64
+    arena and a 1-D float32 action (anything else would be misread). Compiled, or loaded
+    from the cache, once."""
+    entry = _STEP_ONE_F32.get(per_env)
+    if entry is None:
+        one = step_kernels(per_env)[1]
+        compile_for = getattr(one, "compile", None)  # None under NUMBA_DISABLE_JIT
         entry = compile_for(types.float64(types.float64[::1], types.float32[:])) if compile_for else None
-        _STEP_ONE_F32 = entry if callable(entry) else step_one  # numba's compile returns the entry point
-    return _STEP_ONE_F32
+        entry = _STEP_ONE_F32[per_env] = entry if callable(entry) else one  # numba's compile returns it
+    return entry
 
 
-_STEP_ONE_F32 = None
+_STEP_ONE_F32: dict = {}
 
 
 def raise_bad_action(action, shape: tuple[int, ...]) -> None:
@@ -521,6 +549,7 @@ class BatchCore:
         self.noise_rows = len(self.measured) if config["obs_noise"] > 0 else 0
         self.noise_row = self.mem + M_PREV + self.n_act * (1 + self.delay)
         self.randomize = config["randomize"]
+        self.per_env = bool(self.randomize)  # one parameter set per env (step_kernels)
         self.factors = np.ones((B, len(self.randomize)))
         self.orbits = SteadyOrbits(self.model, *self.speed_range()) if config["start"] == "at_speed" else None
         w1, rng = self.params.omega_1, config["omega_ref_range"]
@@ -567,8 +596,10 @@ class BatchCore:
         self.outputs = self.W[:self.info_rows]
         self._noise = self.W[self.noise_row:]
         self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._step_kernel = step_kernels(self.per_env)[0]
 
-    _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "outputs", "_noise", "_draw_views")
+    _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "outputs", "_noise", "_draw_views",
+              "_step_kernel")
 
     def output_bytes(self) -> tuple[memoryview, int]:
         """For a batch of one: a memoryview of the arena's bytes from the first row of ``W``
@@ -606,7 +637,7 @@ class BatchCore:
         c[C_WV], c[C_WT], c[C_WE], c[C_WR] = w["vibration"], w.get("tracking", 0.0), w["effort"], w["rate"]
         c[C_CFAIL] = self.worst_step_cost
         c[C_PENALTY_STEPS] = self.penalty_steps
-        c[C_NOISE], c[C_PER_ENV] = cfg["obs_noise"], float(bool(self.randomize))
+        c[C_NOISE] = cfg["obs_noise"]
         c[C_MAX_SPEED] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
         c[C_QMAX], c[C_QDMAX] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
         c[C_NMEAS] = len(self.measured)
@@ -700,7 +731,7 @@ class BatchCore:
             rng.standard_normal(out=self._noise)
         if k:
             self._draw_reset_inputs(k, rng)
-        ended = step_kernel(self.A, action)
+        ended = self._step_kernel(self.A, action)
         if ended < 0:
             raise_bad_action(action, self.action_shape)
         if self.autoreset:

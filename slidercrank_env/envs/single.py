@@ -14,7 +14,7 @@ from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
 from .core import B_DIV, B_FAIL, B_SAT, B_TERM, N_BOOL, O_EFFORT, O_OMREF, O_RATE, O_T, O_TORQUE, \
-    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_one, \
+    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_kernels, \
     step_one_f32
 from .info import INFO_KEYS, LazyInfo, lazy_info
 
@@ -62,14 +62,14 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._arena = core.A
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
-        self._step_f32 = step_one_f32()
+        self._step_f32, self._step_one = step_one_f32(core.per_env), step_kernels(core.per_env)[1]
         self._build_entries = self._entries
         self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
                                                                 O_EFFORT, O_RATE, O_OMREF)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        for key in ("_outputs", "_obs", "_arena", "_noise", "_step_f32", "_build_entries"):
+        for key in ("_outputs", "_obs", "_arena", "_noise", "_step_f32", "_step_one", "_build_entries"):
             state.pop(key, None)
         state["_viewer"] = None
         return state
@@ -115,7 +115,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         else:
             if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
                 a = self._core.flat_action(a, self.action_space.shape)
-            kernel = step_one
+            kernel = self._step_one
         if self._noise is not None:
             self._np_random.standard_normal(out=self._noise)
         reward = kernel(self._arena, a)
