@@ -101,6 +101,10 @@ def test_second_process_loads_every_kernel_from_the_cache():
     code = ("import numpy as np, gymnasium as gym, slidercrank_env\n"
             "env = gym.make('SliderCrank-v0'); env.reset(seed=0); env.step(np.zeros(2, np.float32))\n"
             "venv = gym.make_vec('SliderCrank-v0', num_envs=3, vectorization_mode='vector_entry_point')\n"
+            "venv.reset(seed=0); venv.step(np.zeros((3, 2), np.float32))\n"
+            "rand = {'EI': [0.9, 1.1]}  # the per-env parameter kernels (closures of another constant)\n"
+            "env = gym.make('SliderCrank-v0', randomize=rand); env.reset(seed=0); env.step(np.zeros(2, np.float32))\n"
+            "venv = gym.make_vec('SliderCrank-v0', num_envs=3, vectorization_mode='vector_entry_point', randomize=rand)\n"
             "venv.reset(seed=0); venv.step(np.zeros((3, 2), np.float32))\n")
     env = dict(os.environ, NUMBA_DEBUG_CACHE="1")
     for _ in range(2):  # the first run fills the cache if this test runs alone
