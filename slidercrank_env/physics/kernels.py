@@ -491,7 +491,9 @@ def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
 
     cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
     theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
-    ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed."""
+    ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed.
+    ``ps``, ``pm``: one parameter set (:func:`~slidercrank_env.physics.model.pack`) for the
+    batch, or one per column stacked on a last axis (``PS_SIZE`` x B, n x ``PM_SIZE`` x B)."""
     B = Y.shape[1]
     cs0 = np.empty((2, B))
     cos_sin(Y, cs0, 0, B)
