@@ -189,6 +189,28 @@ def test_sb3_adapter_has_vecenv_semantics():
         venv.set_attr("dt", 0.1)
 
 
+def test_sb3_adapter_infos_are_each_envs_entries_of_the_stacked_info():
+    from slidercrank_env.envs.info import INFO_KEYS
+    from slidercrank_env.envs.sb3 import SliderCrankSB3VecEnv
+
+    venv = SliderCrankSB3VecEnv("SliderCrank-v0", num_envs=3)
+    venv.seed(2)
+    venv.reset()
+    native = SliderCrankVectorEnv(num_envs=3)
+    native.reset(seed=2)
+    action = np.array([[0.3, -0.2], [1.5, 0.4], [-0.7, 0.0]], dtype=np.float32)
+    infos = venv.step(action)[3]
+    stacked = native.step(action)[4]
+    for i, info in enumerate(infos):
+        assert "episode" not in info and info.get("terminal_observation") is None
+        assert set(info) == set(INFO_KEYS) | {"TimeLimit.truncated"} and info["TimeLimit.truncated"] is False
+        assert type(info["theta"]) is float and info["theta"] == stacked["theta"][i]
+        assert np.array_equal(info["q"], stacked["q"][i]) and np.array_equal(info["q_dot"], stacked["q_dot"][i])
+        assert info["saturated"] is bool(stacked["saturated"][i]) and info["torque"] == stacked["torque"][i]
+        assert info["reward_terms"] == {k: v[i] for k, v in stacked["reward_terms"].items() if not k.startswith("_")}
+    assert infos[1]["saturated"] is True and infos[0]["saturated"] is False
+
+
 def test_sb3_trains_on_the_adapter():
     from stable_baselines3 import PPO
 

@@ -144,8 +144,9 @@ _set = dict.__setitem__
 
 def lazy_info(keys: frozenset, build: Callable[[Any], dict], arg: Any, key: str, value: Any) -> LazyInfo:
     """A :class:`LazyInfo` with the entries ``build(arg)``, whose keys are ``keys``, not built
-    yet, except ``key: value`` (one of them, stored at once so that C code that tests a
-    dict's storage for emptiness, such as ``json.dumps``, goes on to call its methods)."""
+    yet, and ``key: value`` stored at once (one of ``keys``, which the build then provides
+    again, or another entry), so that C code that tests a dict's storage for emptiness, such
+    as ``json.dumps``, goes on to call its methods."""
     info = _new(LazyInfo)
     _set(info, key, value)
     info._src = (keys, build, arg)

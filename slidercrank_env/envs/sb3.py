@@ -4,8 +4,8 @@ SB3 cannot take a Gymnasium ``VectorEnv``; this is the one place that converts. 
 semantics: ``step_wait`` returns ``(obs, rewards, dones, infos)`` with ``dones =
 terminated | truncated``, done envs already reset (by ``reset(options={"reset_mask": dones})``
 of the native env, whose own autoreset is next-step), and per env an info dict holding the
-last step's info plus ``"terminal_observation"`` and ``"TimeLimit.truncated"`` (truncated
-and not terminated).
+last step's info (built when first read, :class:`~slidercrank_env.envs.info.LazyInfo`) plus
+``"terminal_observation"`` and ``"TimeLimit.truncated"`` (truncated and not terminated).
 Imports stable-baselines3: never imported by ``import slidercrank_env``.
 
 >>> import numpy as np
@@ -27,26 +27,26 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, task_id
+from .info import INFO_KEYS, lazy_info
 from .vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv, _SliderCrankVectorBase
 
 _ARRAY_KEYS = ("q", "q_dot")
+_ENV_KEYS = frozenset(INFO_KEYS)
 
 
-def _per_env(info: dict, num_envs: int) -> list[dict]:
-    """Split a stacked info (masks dropped) into one plain dict per env."""
-    out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
+def _env_entries(source: tuple[dict, int]) -> dict:
+    """Env i's entries of a stacked info ``source = (info, i)`` (masks dropped), as plain values."""
+    info, i = source
+    out: dict[str, Any] = {}
     for key, value in info.items():
         if key.startswith("_") or key in ("final_obs", "final_info"):
             continue
         if isinstance(value, dict):
-            for i, sub in enumerate(_per_env(value, num_envs)):
-                out[i][key] = sub
+            out[key] = _env_entries((value, i))
         elif key in _ARRAY_KEYS:
-            for i in range(num_envs):
-                out[i][key] = value[i].copy()
+            out[key] = value[i].copy()
         else:
-            for i, x in enumerate(value.tolist()):
-                out[i][key] = x
+            out[key] = value[i].item()
     return out
 
 
@@ -73,7 +73,7 @@ class SliderCrankSB3VecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         seed = self._seeds[0]
         obs, info = self.venv.reset(seed=seed)
-        self.reset_infos = _per_env(info, self.num_envs)
+        self.reset_infos = [_env_entries((info, i)) for i in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -84,17 +84,17 @@ class SliderCrankSB3VecEnv(VecEnv):
     def step_wait(self):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         dones = terminated | truncated
-        infos = _per_env(info, self.num_envs)
+        # per env a lazy info (built from the stacked one when first read: SB3 itself only
+        # looks up "episode", "terminal_observation" and "TimeLimit.truncated")
+        infos = [lazy_info(_ENV_KEYS, _env_entries, (info, i), "TimeLimit.truncated", flag)
+                 for i, flag in enumerate((truncated & ~terminated).tolist())]
         if dones.any():
             index = np.flatnonzero(dones)
             for i in index:
                 infos[i]["terminal_observation"] = obs[i].copy()
             obs, reset_info = self.venv.reset(options={"reset_mask": dones})
-            reset_infos = _per_env(reset_info, self.num_envs)
             for i in index:
-                self.reset_infos[i] = reset_infos[i]
-        for i, flag in enumerate((truncated & ~terminated).tolist()):
-            infos[i]["TimeLimit.truncated"] = flag
+                self.reset_infos[i] = _env_entries((reset_info, i))
         return obs, reward.astype(np.float32), dones, infos
 
     def close(self) -> None:
