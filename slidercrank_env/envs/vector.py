@@ -90,8 +90,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
-        values, flags = core.outputs.copy(), core.Bo.copy()
-        return core.obs.copy(), lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV])
+        return core.obs.copy(), self._lazy_info(core.outputs.copy(), core.Bo.copy())
 
     def step(self, actions):
         """Step every env. Autoreset ``AutoresetMode.NEXT_STEP``: an env that terminated
@@ -107,7 +106,11 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         core.step(a.ravel(), self._np_random)
         values, flags = core.outputs.copy(), core.Bo.copy()
         return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
-                lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV]))
+                self._lazy_info(values, flags))
+
+    def _lazy_info(self, values: np.ndarray, flags: np.ndarray):
+        """The info of a step from fresh copies of the core's output rows and flags."""
+        return lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV])
 
     def _info(self, outputs: tuple[np.ndarray, np.ndarray]) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
