@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from slidercrank_env.envs.config import task_id
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 
@@ -43,7 +45,7 @@ def resolve_config(algo: str, env_id: str, config_file: str | Path | None = None
     if algo not in ("ppo", "sac"):
         raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
     table = json.loads((CONFIG_DIR / f"{algo}.json").read_text())
-    short_id = env_id.split(":")[-1]
+    short_id = task_id(env_id)
     cfg = deep_merge(table["default"], table.get(short_id, {}))
     if config_file is not None:
         extra = json.loads(Path(config_file).read_text())
@@ -118,8 +120,7 @@ def make_envs(cfg: dict, seed: int, n_envs: int, training: bool):
 
 # ----- callbacks ---------------------------------------------------------------------------
 def _callbacks(cfg: dict, run_dir: Path, eval_env, total: int, quiet: bool):
-    from stable_baselines3.common.callbacks import (BaseCallback, CallbackList, CheckpointCallback,
-                                                    EvalCallback)
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
 
     class TqdmCallback(BaseCallback):
         def _on_training_start(self) -> None:
@@ -248,7 +249,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    short_id = args.env.split(":")[-1]
+    short_id = task_id(args.env)
     out = args.out or f"runs/{short_id}_{args.algo}_s{args.seed}"
     command = "slidercrank train " + shlex.join(sys.argv[2:]) if len(sys.argv) > 2 else None
     run_dir = train(args.algo, args.env, out, seed=args.seed, timesteps=args.timesteps, n_envs=args.n_envs,

@@ -20,7 +20,8 @@ name           controller                                                tasks
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization

@@ -26,8 +26,9 @@ and :func:`slidercrank_env.evaluation.evaluate` take it like a trained agent.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

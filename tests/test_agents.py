@@ -12,8 +12,8 @@ pytest.importorskip("stable_baselines3")
 
 from agents.policy import load_agent, shipped_agents  # noqa: E402
 from agents.train import resolve_config  # noqa: E402
+from benchmark.cli import main as cli  # noqa: E402
 from slidercrank_env import evaluation as E  # noqa: E402
-from slidercrank_env.cli import main as cli  # noqa: E402
 
 TINY = {
     "ppo": {"n_envs": 2, "eval": {"freq": 128, "episodes": 1}, "checkpoint_freq": 128,

@@ -17,8 +17,14 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import slidercrank_env
-from slidercrank_env.envs import (SliderCrankConstantSpeedEnv, SliderCrankEnv, env_config, make_layout,
-                                  scale_action, unscale_action)
+from slidercrank_env.envs import (
+    SliderCrankConstantSpeedEnv,
+    SliderCrankEnv,
+    env_config,
+    make_layout,
+    scale_action,
+    unscale_action,
+)
 from slidercrank_env.envs.config import W_FAIL_PER_LENGTH
 from slidercrank_env.physics import SliderCrankModel, SliderCrankParams, rk4_step
 
@@ -128,9 +134,11 @@ def test_docstring_has_spec_sections_tables_and_example(cls):
 
 # ----- arguments ----------------------------------------------------------------------------
 @pytest.mark.parametrize("env_id", IDS)
-def test_unknown_and_invalid_arguments_raise_value_error(env_id):
-    with pytest.raises(ValueError, match="unknown argument"):
+def test_unknown_arguments_raise_type_error_and_invalid_values_value_error(env_id):
+    with pytest.raises(TypeError, match="got an unexpected keyword argument 'omega_reference'; valid: .*'omega_ref'"):
         gym.make(env_id, omega_reference=0.4)
+    with pytest.raises(TypeError, match="got unexpected keyword arguments 'a', 'frameskip'"):
+        gym.make(env_id, frameskip=2, a=1)
     bad = [({"omega_ref": -0.1}, "omega_ref"), ({"omega_ref": float("nan")}, "omega_ref"),
            ({"omega_ref_range": [0.5, 0.3]}, "omega_ref_range"), ({"obs_noise": -1.0}, "obs_noise"),
            ({"action_delay": 1.5}, "action_delay"), ({"observation": "pixels"}, "observation"),

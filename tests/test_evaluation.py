@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import slidercrank_env  # noqa: F401
+from benchmark import reporting as R
 from slidercrank_env import evaluation as E
 
 V0, CS = "SliderCrank-v0", "SliderCrankConstantSpeed-v0"
@@ -101,9 +102,9 @@ def test_a_failed_episode_is_recorded():
 
 
 def test_baselines_and_sb3_models_through_the_same_evaluator():
-    import baselines
     from stable_baselines3 import PPO
 
+    import baselines
     from agents.policy import NormalizedPolicy
 
     fl = E.evaluate(baselines.make("fl", V0), V0, SHORT, seeds=[1000])
@@ -134,24 +135,24 @@ def test_bad_arguments():
 def test_tables_files_and_figures(tmp_path):
     a = E.evaluate(Constant([0.0]), CS, SHORT, seeds=[1, 2], name="zero")
     b = E.evaluate(Constant([0.2]), CS, SHORT, seeds=[1, 2], name="push")
-    md = E.markdown_table([a, b])
+    md = R.markdown_table([a, b])
     assert md.count("\n") == 3 and "| zero |" in md and "rms_w_mm [mm]" in md
-    rows = list(csv.DictReader(open(E.write_csv([a, b], tmp_path / "s.csv"))))
+    rows = list(csv.DictReader(open(R.write_csv([a, b], tmp_path / "s.csv"))))
     assert [r["policy"] for r in rows] == ["zero", "push"]
     assert float(rows[0]["rms_w_mm"]) == pytest.approx(a.summary()["rms_w_mm"]["mean"])
-    per = list(csv.DictReader(open(E.write_csv([a, b], tmp_path / "e.csv", per_episode=True))))
+    per = list(csv.DictReader(open(R.write_csv([a, b], tmp_path / "e.csv", per_episode=True))))
     assert len(per) == 4 and per[1]["seed"] == "2"
-    data = json.loads(E.write_json([a], tmp_path / "a.json", extra={"command": "x"}).read_text())
+    data = json.loads(R.write_json([a], tmp_path / "a.json", extra={"command": "x"}).read_text())
     assert data["command"] == "x" and data["evaluations"][0]["seeds"] == [1, 2]
-    npz = np.load(E.save_trajectories([a], tmp_path / "t.npz"))
+    npz = np.load(R.save_trajectories([a], tmp_path / "t.npz"))
     np.testing.assert_array_equal(npz["0/1/w_mid"], a.trajectories[0].w_mid)
-    for fn in (E.plot_time_histories, E.plot_phase_plane, E.plot_metric_bars):
+    for fn in (R.plot_time_histories, R.plot_phase_plane, R.plot_metric_bars):
         path = fn([a, b], tmp_path / f"{fn.__name__}.png")
         assert path.stat().st_size > 10_000
 
 
 def test_cli_evaluate_and_compare(tmp_path, capsys):
-    from agents import compare, evaluate
+    from benchmark import compare, evaluate
 
     out = tmp_path / "ev"
     assert evaluate.main(["--policy", "smc-eq", "--episodes", "2", "--ideal-actuators", "--out", str(out),
@@ -182,7 +183,7 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from agents import compare, evaluate
+    from benchmark import compare, evaluate
 
     folder = tmp_path / "ppo-cs"
     folder.mkdir()
@@ -203,7 +204,7 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
 
 def test_default_compare_plan_covers_every_applicable_baseline():
     import baselines
-    from agents import compare
+    from benchmark import compare
 
     jobs = compare.plan(None, [V0, CS], ["real", "ideal"], {})
     baseline_jobs = [(s, e, kw["ideal_actuators"]) for s, e, kw in jobs if kw is not None]
@@ -212,7 +213,7 @@ def test_default_compare_plan_covers_every_applicable_baseline():
 
 
 def test_imports_stay_light():
-    code = ("import sys, slidercrank_env.evaluation, agents.evaluate, agents.compare; "
+    code = ("import sys, slidercrank_env.evaluation, benchmark.evaluate, benchmark.compare; "
             "heavy = [m for m in ('torch', 'stable_baselines3', 'matplotlib', 'baselines') if m in sys.modules]; "
             "print(heavy); sys.exit(bool(heavy))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

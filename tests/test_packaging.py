@@ -67,7 +67,7 @@ def test_import_physics_has_no_gym_or_torch(tmp_path):
 def test_console_script_declared():
     scripts = [ep for ep in metadata.entry_points(group="console_scripts") if ep.name == "slidercrank"]
     assert len(scripts) == 1
-    assert scripts[0].value == "slidercrank_env.cli:main"
+    assert scripts[0].value == "benchmark.cli:main"
 
 
 def _console_script() -> str:
@@ -89,7 +89,7 @@ def test_console_script_help_exits_zero():
 def test_cli_help_does_not_load_torch():
     """``slidercrank --help`` lists the sub-commands without importing any of them."""
     loaded = _modules_after_import(
-        "from slidercrank_env import cli\n"
+        "from benchmark import cli\n"
         "try:\n    cli.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0, e.code")
     assert not loaded & {"torch", "stable_baselines3", "agents", "baselines"}
 

@@ -95,13 +95,14 @@ def test_axial_load_must_be_bool(value):
 
 
 def test_unknown_keyword_rejected_everywhere():
-    with pytest.raises(ValueError, match="stifness"):
+    """Unknown keyword arguments: TypeError in Python's wording; unknown keys of a data dict: ValueError."""
+    with pytest.raises(TypeError, match="got an unexpected keyword argument 'stifness'; valid: .*'EI'"):
         P.paper(stifness=1.0)
-    with pytest.raises(ValueError, match="stifness"):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'stifness'"):
         P.steel_strip(stifness=1.0)
-    with pytest.raises(ValueError, match="stifness"):
+    with pytest.raises(ValueError, match="unexpected keyword argument 'stifness'"):
         P.from_dict({"preset": "paper", "stifness": 1.0})
-    with pytest.raises(ValueError, match="stifness"):
+    with pytest.raises(TypeError, match=r"replace\(\) got an unexpected keyword argument 'stifness'"):
         P.paper().replace(stifness=1.0)
 
 

@@ -19,8 +19,15 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from slidercrank_env.physics import (SliderCrankModel, SliderCrankParams, advance, reference_solve,
-                                     rk4_step, simulate_rk4, substeps)
+from slidercrank_env.physics import (
+    SliderCrankModel,
+    SliderCrankParams,
+    advance,
+    reference_solve,
+    rk4_step,
+    simulate_rk4,
+    substeps,
+)
 
 P = SliderCrankParams
 CS = 1e-20  # complex-step size
@@ -353,7 +360,7 @@ def test_rigid_limit_error_falls_like_one_over_EI():
     for f in factors:
         model = SliderCrankModel(P.paper(n_modes=1, EI=0.2 * f, zeta=0.02))
         flex = reference_solve(model, np.zeros(4), (0.0, 1.0), torque=0.1, t_eval=t_eval, rtol=1e-11, atol=1e-13)
-        rigid = solve_ivp(lambda t, y: [y[1], model.rigid_accelerations(y[0], y[1], 0.1)], (0.0, 1.0),
+        rigid = solve_ivp(lambda t, y, model=model: [y[1], model.rigid_accelerations(y[0], y[1], 0.1)], (0.0, 1.0),
                           [0.0, 0.0], method="DOP853", rtol=1e-12, atol=1e-14, t_eval=t_eval)
         assert rigid.y[0, -1] > 1.5                           # the crank turned a good part of a turn
         errors.append(np.max(np.abs(flex.y[0] - rigid.y[0])))

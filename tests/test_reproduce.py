@@ -1,4 +1,4 @@
-"""The paper-reproduction machinery (``slidercrank reproduce``, baselines/studies).
+"""The paper-reproduction machinery (``slidercrank reproduce``, reproduction/).
 
 The claim checks run on the reduced grids of ``Settings.quick_settings()``; the model facts
 they rest on are asserted here (resonance at Omega = 1, growth with crank length, a second
@@ -16,10 +16,16 @@ import re
 import numpy as np
 import pytest
 
-from baselines.studies import closed_loop, constant_speed, open_loop
-from baselines.studies.settings import Settings
-from baselines.studies.simulate import (growth_rates, poincare, poincare_period, speed_bands,
-                                        steady_amplitudes, transient_time)
+from reproduction import closed_loop, constant_speed, open_loop
+from reproduction.settings import Settings
+from reproduction.simulate import (
+    growth_rates,
+    poincare,
+    poincare_period,
+    speed_bands,
+    steady_amplitudes,
+    transient_time,
+)
 from slidercrank_env.physics import SliderCrankParams
 
 QUICK = Settings.quick_settings()
@@ -180,7 +186,7 @@ def test_sliding_mode_chatters_and_equivalent_control_fixes_it():
 
 # ----- the command line -------------------------------------------------------------
 def test_cli_quick_end_to_end(tmp_path):
-    from slidercrank_env.cli import main
+    from benchmark.cli import main
 
     assert main(["reproduce", "--out", str(tmp_path), "--quick", "--no-progress"]) == 0
     report = (tmp_path / "REPORT.md").read_text()

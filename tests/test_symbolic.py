@@ -63,7 +63,7 @@ def _integral_of_affine(c, X, Ps, ints):
     return out + sum(sp.diff(c, P) * ints["phi"][i] for i, P in enumerate(Ps))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def derive(n: int, axial: bool):
     """Lambdified M(args), h(args), E(args) with args = (theta, q.., theta_dot, q_dot.., params..)."""
     r, l, rhoA, ms, Ic, EI, g, mcrc = sp.symbols(PARAM_NAMES, positive=True)

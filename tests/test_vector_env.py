@@ -89,7 +89,7 @@ def test_next_step_autoreset_in_a_batch():
     assert envs.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
     envs.reset(seed=0)
     zero = np.zeros((3, 1), dtype=np.float32)
-    for k in range(3):
+    for _k in range(3):
         obs, reward, terminated, truncated, info = envs.step(zero)
     assert truncated.all() and info["t"] == pytest.approx([0.03] * 3)
     last = obs.copy()
@@ -159,7 +159,7 @@ def test_record_episode_statistics_wrapper_understands_same_step():
 
 # ----- stable-baselines3 -----------------------------------------------------------------
 def test_sb3_adapter_has_vecenv_semantics():
-    from slidercrank_env.envs.sb3 import SliderCrankSB3VecEnv
+    from agents.sb3_vec_env import SliderCrankSB3VecEnv
 
     venv = SliderCrankSB3VecEnv("SliderCrankConstantSpeed-v0", num_envs=3, max_episode_steps=4,
                                 omega_ref_range=[0.3, 0.4])
@@ -190,8 +190,8 @@ def test_sb3_adapter_has_vecenv_semantics():
 
 
 def test_sb3_adapter_infos_are_each_envs_entries_of_the_stacked_info():
+    from agents.sb3_vec_env import SliderCrankSB3VecEnv
     from slidercrank_env.envs.info import INFO_KEYS
-    from slidercrank_env.envs.sb3 import SliderCrankSB3VecEnv
 
     venv = SliderCrankSB3VecEnv("SliderCrank-v0", num_envs=3)
     venv.seed(2)
@@ -214,7 +214,7 @@ def test_sb3_adapter_infos_are_each_envs_entries_of_the_stacked_info():
 def test_sb3_trains_on_the_adapter():
     from stable_baselines3 import PPO
 
-    from slidercrank_env.envs.sb3 import SliderCrankSB3VecEnv
+    from agents.sb3_vec_env import SliderCrankSB3VecEnv
 
     venv = SliderCrankSB3VecEnv("SliderCrank-v0", num_envs=4)
     model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, seed=0, device="cpu")

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Mapping
 from dataclasses import fields
-from typing import Any, Mapping
+from typing import Any
 
 from ..physics import SliderCrankModel, SliderCrankParams, substeps
+from ..physics.params import unexpected_keywords_message
 from .observation import KINDS, ObservationLayout
 
 V0 = "SliderCrank-v0"
@@ -142,7 +144,8 @@ def env_config(env_id: str, **kwargs: Any) -> dict:
     """Validated, resolved and JSON-able keyword arguments of a task (defaults filled in).
 
     ``render_mode`` is accepted and left out (it is display, not task). Unknown keyword
-    arguments raise ``ValueError``.
+    arguments raise ``TypeError`` in Python's wording (``got an unexpected keyword argument
+    'x'``) plus the valid names; invalid values raise ``ValueError`` naming the argument.
 
     >>> cfg = env_config("SliderCrank-v0", omega_ref=0.3)
     >>> cfg["omega_ref"], cfg["start"], cfg["params"]["n_modes"]
@@ -152,7 +155,7 @@ def env_config(env_id: str, **kwargs: Any) -> dict:
     kwargs.pop("render_mode", None)
     unknown = sorted(set(kwargs) - set(DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown argument(s) {unknown} for {tid}; valid: {sorted(DEFAULTS) + ['render_mode']}")
+        raise TypeError(unexpected_keywords_message(tid, unknown, sorted(DEFAULTS) + ["render_mode"]))
     given = {**DEFAULTS, **kwargs}
     nominal = _params(given["params"])
     cfg: dict[str, Any] = {"params": nominal.to_dict()}

@@ -47,8 +47,16 @@ from ..physics import kernels as K
 from ..physics.model import pack
 from . import actions, observation, starting
 from .actions import action_bound
-from .config import (EPISODE_SECONDS, MAX_ANGLE_PER_SUBSTEP, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH,
-                     layout_of, nominal_params, speed_range, substeps_for)
+from .config import (
+    EPISODE_SECONDS,
+    MAX_ANGLE_PER_SUBSTEP,
+    W_FAIL_PER_LENGTH,
+    W_SCALE_PER_LENGTH,
+    layout_of,
+    nominal_params,
+    speed_range,
+    substeps_for,
+)
 from .observation import OBS_LIMIT, encode_columns
 from .starting import SteadyOrbits, orbit_state
 

@@ -13,9 +13,26 @@ from ..physics import SliderCrankParams
 from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
-from .core import B_DIV, B_FAIL, B_SAT, B_TERM, N_BOOL, O_EFFORT, O_OMREF, O_RATE, O_T, O_TORQUE, \
-    O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore, raise_bad_action, step_kernels, \
-    step_one_f32
+from .core import (
+    B_DIV,
+    B_FAIL,
+    B_SAT,
+    B_TERM,
+    N_BOOL,
+    O_EFFORT,
+    O_OMREF,
+    O_RATE,
+    O_T,
+    O_TORQUE,
+    O_TRACK,
+    O_VIB,
+    O_VOLTAGE,
+    O_WMID,
+    BatchCore,
+    raise_bad_action,
+    step_kernels,
+    step_one_f32,
+)
 from .info import INFO_KEYS, LazyInfo, lazy_info
 
 _F32 = np.dtype(np.float32)
@@ -295,7 +312,8 @@ class SliderCrankEnv(_SliderCrankBase):
     ## Arguments
 
     ``gym.make("SliderCrank-v0", **kwargs)``, JSON-able, validated at construction
-    (unknown names raise ``ValueError``); ``env.unwrapped.config`` is the resolved dict.
+    (unknown names raise ``TypeError`` as Python does, invalid values ``ValueError``);
+    ``env.unwrapped.config`` is the resolved dict.
 
     - ``params``: dict for ``SliderCrankParams.from_dict``: ``{"preset": "paper" |
       "steel_strip", "n_modes": n, "axial_load": bool, "torque_limit": ..., "voltage_limit":

@@ -14,8 +14,24 @@ from ..physics import SliderCrankParams
 from .actions import action_bound
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, V0, env_config
-from .core import B_DIV, B_FAIL, B_SAT, B_TERM, B_TRUNC, O_EFFORT, O_OMREF, O_RATE, O_REWARD, O_T, \
-    O_TORQUE, O_TRACK, O_VIB, O_VOLTAGE, O_WMID, BatchCore
+from .core import (
+    B_DIV,
+    B_FAIL,
+    B_SAT,
+    B_TERM,
+    B_TRUNC,
+    O_EFFORT,
+    O_OMREF,
+    O_RATE,
+    O_REWARD,
+    O_T,
+    O_TORQUE,
+    O_TRACK,
+    O_VIB,
+    O_VOLTAGE,
+    O_WMID,
+    BatchCore,
+)
 from .info import INFO_KEYS, TERM_KEYS, lazy_info
 from .single import check_render_mode
 

@@ -7,7 +7,7 @@ In prescribed-speed mode theta_dot is held constant and only the q rows evolve.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -62,13 +63,13 @@ class SliderCrankParams:
 
     # ----- presets -------------------------------------------------------------
     @classmethod
-    def paper(cls, n_modes: int = 1, **overrides: Any) -> "SliderCrankParams":
+    def paper(cls, n_modes: int = 1, **overrides: Any) -> SliderCrankParams:
         """Table 1 of the paper read in SI units (MODEL.md §5). The crank is a bar of the
         rod's section, so unless overridden ``m_c = rho_A r`` and ``r_c = r/2``."""
         return cls._preset({}, n_modes, overrides)
 
     @classmethod
-    def steel_strip(cls, n_modes: int = 1, **overrides: Any) -> "SliderCrankParams":
+    def steel_strip(cls, n_modes: int = 1, **overrides: Any) -> SliderCrankParams:
         """A physical 20 x 0.843 mm spring-steel strip rod (EI = 0.2 N m^2, 40 g).
 
         Under ``axial_load=True`` the slider's inertia load amplifies the vibration from
@@ -80,8 +81,8 @@ class SliderCrankParams:
         return cls._preset(base, n_modes, overrides)
 
     @classmethod
-    def _preset(cls, base: dict, n_modes: int, overrides: Mapping[str, Any]) -> "SliderCrankParams":
-        _reject_unknown(overrides)
+    def _preset(cls, base: dict, n_modes: int, overrides: Mapping[str, Any]) -> SliderCrankParams:
+        _reject_unknown(overrides, cls.__name__)
         values = {**base, "n_modes": n_modes, **overrides}
         r = _real(values.get("r", cls.r), "r")
         rho_A = _real(values.get("rho_A", cls.rho_A), "rho_A")
@@ -90,7 +91,7 @@ class SliderCrankParams:
         return cls(**values)
 
     @classmethod
-    def from_dict(cls, mapping: Mapping[str, Any] | None) -> "SliderCrankParams":
+    def from_dict(cls, mapping: Mapping[str, Any] | None) -> SliderCrankParams:
         """Build from plain data: ``{"preset": "paper"|"steel_strip", <field>: value}``.
 
         Unknown keys raise ``ValueError`` naming them."""
@@ -99,14 +100,15 @@ class SliderCrankParams:
         if preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
         n_modes = data.pop("n_modes", 1)
+        _reject_unknown(data, "from_dict", ValueError)
         return PRESETS[preset](cls, n_modes=n_modes, **data)
 
     def to_dict(self) -> dict:
         """Plain-data view (JSON-able); ``from_dict(p.to_dict()) == p``."""
         return dataclasses.asdict(self)
 
-    def replace(self, **changes: Any) -> "SliderCrankParams":
-        _reject_unknown(changes)
+    def replace(self, **changes: Any) -> SliderCrankParams:
+        _reject_unknown(changes, "replace")
         return dataclasses.replace(self, **changes)
 
     # ----- derived quantities --------------------------------------------------
@@ -203,10 +205,22 @@ def _real(value: Any, name: str) -> float:
     return float(value)
 
 
-def _reject_unknown(keys) -> None:
+def _reject_unknown(keys, caller: str, error: type[Exception] = TypeError) -> None:
+    """Python's wording for an unknown keyword (TypeError), plus the valid names."""
     unknown = sorted(set(keys) - _FIELD_NAMES)
     if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown}; valid: {sorted(_FIELD_NAMES)}")
+        raise error(unexpected_keywords_message(caller, unknown, sorted(_FIELD_NAMES)))
+
+
+def unexpected_keywords_message(caller: str, unknown, valid) -> str:
+    """``f() got an unexpected keyword argument 'x'; valid: [...]``, as Python words it.
+
+    >>> unexpected_keywords_message("f", ["x"], ["a", "b"])
+    "f() got an unexpected keyword argument 'x'; valid: ['a', 'b']"
+    """
+    names = ", ".join(repr(k) for k in unknown)
+    noun = "an unexpected keyword argument" if len(unknown) == 1 else "unexpected keyword arguments"
+    return f"{caller}() got {noun} {names}; valid: {list(valid)}"
 
 
 def _validate(p: SliderCrankParams) -> None:

@@ -13,10 +13,10 @@ import sys
 COMMANDS = {
     "demo": ("slidercrank_env.demo", "simulate the open-loop mechanism; print and plot the mid-span deflection"),
     "bench": ("slidercrank_env.bench", "measure env steps/s against Gymnasium's Pendulum-v1 and CartPoleVectorEnv"),
-    "evaluate": ("agents.evaluate", "evaluate one policy (a baseline or a trained agent) on the fixed seed protocol"),
-    "compare": ("agents.compare", "evaluate the shipped agents and every baseline on the same seeds; write results/"),
+    "evaluate": ("benchmark.evaluate", "evaluate one policy (a baseline or a trained agent) on the fixed seed protocol"),
+    "compare": ("benchmark.compare", "evaluate the shipped agents and every baseline on the same seeds; write results/"),
     "train": ("agents.train", "train a PPO or SAC agent (stable-baselines3) from a config file"),
-    "reproduce": ("baselines.reproduce", "regenerate the seed paper's studies as figures plus REPORT.md"),
+    "reproduce": ("reproduction.cli", "regenerate the seed paper's studies as figures plus REPORT.md"),
 }
 
 

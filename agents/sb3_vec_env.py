@@ -9,7 +9,7 @@ last step's info (built when first read, :class:`~slidercrank_env.envs.info.Lazy
 Imports stable-baselines3: never imported by ``import slidercrank_env``.
 
 >>> import numpy as np
->>> from slidercrank_env.envs.sb3 import SliderCrankSB3VecEnv
+>>> from agents.sb3_vec_env import SliderCrankSB3VecEnv
 >>> venv = SliderCrankSB3VecEnv("SliderCrankConstantSpeed-v0", num_envs=2)
 >>> _ = venv.seed(0)
 >>> obs = venv.reset()
@@ -26,9 +26,9 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, task_id
-from .info import INFO_KEYS, lazy_info
-from .vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv, _SliderCrankVectorBase
+from slidercrank_env.envs.config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, task_id
+from slidercrank_env.envs.info import INFO_KEYS, lazy_info
+from slidercrank_env.envs.vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv, _SliderCrankVectorBase
 
 _ARRAY_KEYS = ("q", "q_dot")
 _ENV_KEYS = frozenset(INFO_KEYS)

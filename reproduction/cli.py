@@ -1,6 +1,6 @@
 """``slidercrank reproduce``: regenerate the seed paper's studies from the model.
 
-Writes, into ``--out`` (default ``reproduction/``), PNG + SVG figures matching the paper's
+Writes, into ``--out`` (default ``results/reproduction/``), PNG + SVG figures matching the paper's
 Figs. 2-7 and 9-13 (plus a few that make its claims checkable: an open-loop summary, the
 critical-speed map, the feedback linearization with real actuator limits), ``REPORT.md``
 (every claim of the paper's Sections 3.1-3.4, 4 and 5 against the model, with the figure
@@ -24,15 +24,15 @@ from pathlib import Path
 
 from slidercrank_env.physics import SliderCrankParams
 
-from .studies import closed_loop, constant_speed, open_loop
-from .studies.report import write_report
-from .studies.settings import Settings
-from .studies.simulate import transient_time
+from . import closed_loop, constant_speed, open_loop
+from .report import write_report
+from .settings import Settings
+from .simulate import transient_time
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("reproduction"),
-                        help="output folder for the figures, REPORT.md and config.json (default ./reproduction)")
+    parser.add_argument("--out", type=Path, default=Path("results") / "reproduction",
+                        help="output folder for the figures, REPORT.md and config.json (default results/reproduction)")
     parser.add_argument("--quick", action="store_true",
                         help="reduced grids and horizons (a smoke run in seconds; numbers less converged)")
     parser.add_argument("--no-closed-loop", action="store_true",
@@ -238,7 +238,7 @@ def _settings_notes(s: Settings, cl_reason: str, cl) -> list[str]:
             f"whose open-loop episode stays inside the env's failure bound |w(l/2)| ≤ l/10 - {starts}.")
     else:
         lines.append(f"- **Figs. 10-13 (closed loop): not run** - {cl_reason}. The code "
-                     "(`baselines/studies/closed_loop.py`) follows the env contract and runs once they import.")
+                     "(`reproduction/closed_loop.py`) follows the env contract and runs once they import.")
     return lines
 
 

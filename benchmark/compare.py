@@ -24,8 +24,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from agents.policy import shipped_agents
+
 from .evaluate import ENV_IDS, _json_arg, add_protocol_args, is_agent_spec, load_policy, short_id
-from .policy import shipped_agents
 
 
 def _agent_meta(spec: str) -> dict:
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from slidercrank_env import evaluation as E
 
+
     actuators = ["real", "ideal"] if args.actuators == "both" else [args.actuators]
     jobs = plan(args.policies, list(args.envs), actuators, _json_arg(args.env_kwargs, "--env-kwargs"))
     seeds = E.default_seeds(args.episodes, args.seed_start)
@@ -115,26 +117,27 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _write(evaluations, out: Path, seeds: list[int]) -> None:
-    from slidercrank_env import evaluation as E
+
+    from . import reporting as R
 
     out.mkdir(parents=True, exist_ok=True)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    table = E.markdown_table(evaluations)
+    table = R.markdown_table(evaluations)
     print(f"\n{len(seeds)} episodes per row, seeds {seeds[0]}..{seeds[-1]}; mean ± 95 % CI\n")
-    print(E.text_table(evaluations))
+    print(R.text_table(evaluations))
     (out / "comparison.md").write_text(
         f"# Comparison\n\nCommand: `{command}`\n\n{len(seeds)} episodes per row (seeds {seeds[0]}..{seeds[-1]}), "
         f"mean ± 95 % confidence half-width (t-distribution).\n\n{table}\n")
-    E.write_csv(evaluations, out / "comparison.csv")
-    E.write_csv(evaluations, out / "episodes.csv", per_episode=True)
-    E.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})
-    E.plot_metric_bars(evaluations, out / "comparison_bars.png")
+    R.write_csv(evaluations, out / "comparison.csv")
+    R.write_csv(evaluations, out / "episodes.csv", per_episode=True)
+    R.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})
+    R.plot_metric_bars(evaluations, out / "comparison_bars.png")
     groups: dict[tuple[str, str], list] = {}
     for ev in evaluations:
         groups.setdefault((short_id(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
     for (env, act), evs in groups.items():
-        E.plot_time_histories(evs, out / f"time_histories_{env}_{act}.png", title=f"{env}, {act} actuators")
-        E.plot_phase_plane(evs, out / f"phase_plane_{env}_{act}.png")
+        R.plot_time_histories(evs, out / f"time_histories_{env}_{act}.png", title=f"{env}, {act} actuators")
+        R.plot_phase_plane(evs, out / f"phase_plane_{env}_{act}.png")
     print(f"\nwrote {out}/: comparison.md comparison.csv episodes.csv comparison.json comparison_bars.png "
           f"and {len(groups)} time-history / phase-plane figures")
 

@@ -18,12 +18,10 @@ import shlex
 import sys
 from pathlib import Path
 
-ENV_IDS = ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")
+from slidercrank_env.envs.config import TASK_IDS, task_id
 
-
-def short_id(env_id: str) -> str:
-    """``slidercrank_env:SliderCrank-v0`` -> ``SliderCrank-v0``."""
-    return env_id.split(":")[-1]
+ENV_IDS = TASK_IDS
+short_id = task_id
 
 
 def is_agent_spec(spec: str) -> bool:
@@ -46,7 +44,7 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
     normalizes observations with the saved VecNormalize statistics; its env id and kwargs
     come from its ``meta.json`` unless given."""
     if is_agent_spec(spec):
-        from .policy import load_agent
+        from agents.policy import load_agent
 
         if options:
             raise ValueError("options: controller options apply to baselines, not to trained agents")
@@ -114,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from slidercrank_env import evaluation as E
 
+    from . import reporting as R
+
     env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
     if args.ideal_actuators:
         env_kwargs["ideal_actuators"] = True
@@ -126,14 +126,14 @@ def _run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"\n{name} on {env_id} ({act} actuators), {len(seeds)} episodes, seeds {seeds[0]}..{seeds[-1]}; "
           f"mean ± 95 % CI\n")
-    print(E.text_table([ev]))
+    print(R.text_table([ev]))
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    E.write_csv([ev], out / "summary.csv")
-    E.write_csv([ev], out / "episodes.csv", per_episode=True)
-    E.write_json([ev], out / "evaluation.json", extra={"command": command, "seeds": seeds})
-    E.save_trajectories([ev], out / "trajectories.npz")
-    E.plot_time_histories([ev], out / "time_histories.png", title=f"{name} on {short_id(env_id)} ({act})")
-    E.plot_phase_plane([ev], out / "phase_plane.png")
+    R.write_csv([ev], out / "summary.csv")
+    R.write_csv([ev], out / "episodes.csv", per_episode=True)
+    R.write_json([ev], out / "evaluation.json", extra={"command": command, "seeds": seeds})
+    R.save_trajectories([ev], out / "trajectories.npz")
+    R.plot_time_histories([ev], out / "time_histories.png", title=f"{name} on {short_id(env_id)} ({act})")
+    R.plot_phase_plane([ev], out / "phase_plane.png")
     print(f"\nwrote {out}/: summary.csv episodes.csv evaluation.json trajectories.npz "
           f"time_histories.png phase_plane.png")
     return 0

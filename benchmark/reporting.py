@@ -1,0 +1,184 @@
+"""Reporting of evaluations: terminal and markdown tables, CSV / JSON / NPZ files, figures.
+
+The protocol itself (rollouts, metrics, aggregates) is :mod:`slidercrank_env.evaluation`;
+this module only presents its :class:`~slidercrank_env.evaluation.Evaluation` objects.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from slidercrank_env.envs.config import task_id
+from slidercrank_env.evaluation import METRICS, Evaluation, _jsonable
+
+
+def _fmt(mean: float, ci: float) -> str:
+    if not np.isfinite(mean):
+        return "n/a"
+    digits = 3 if abs(mean) < 10 else (2 if abs(mean) < 1000 else 0)
+    if abs(mean) >= 1e5:
+        return f"{mean:.3g}" + (f" ± {ci:.2g}" if np.isfinite(ci) else "")
+    return f"{mean:.{digits}f}" + (f" ± {ci:.{digits}f}" if np.isfinite(ci) else "")
+
+
+def summary_rows(evaluations: Sequence[Evaluation], metrics: Sequence[str] = tuple(METRICS)) -> list[dict]:
+    """One flat row per evaluation: policy, env, actuators, episodes, metric means and CIs."""
+    rows = []
+    for ev in evaluations:
+        s = ev.summary()
+        row: dict[str, Any] = {"policy": ev.name, "env": ev.env_id, "actuators": "ideal" if ev.ideal else "real",
+                               "episodes": len(ev.seeds)}
+        for k in metrics:
+            row[k] = s[k]["mean"]
+            row[f"{k}_ci95"] = s[k]["ci95"]
+        rows.append(row)
+    return rows
+
+
+def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = tuple(METRICS)) -> str:
+    """Markdown table of mean ± 95 % CI per metric, one row per evaluation."""
+    head = ["policy", "env", "actuators"] + [f"{k} [{METRICS[k][0]}]" for k in metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in summary_rows(evaluations, metrics):
+        cells = [row["policy"], row["env"], row["actuators"]] + [_fmt(row[k], row[f"{k}_ci95"]) for k in metrics]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def text_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = tuple(METRICS)) -> str:
+    """Fixed-width table for the terminal."""
+    head = ["policy", "env", "act"] + list(metrics)
+    body = [[r["policy"], r["env"], r["actuators"]] + [_fmt(r[k], r[f"{k}_ci95"]) for k in metrics]
+            for r in summary_rows(evaluations, metrics)]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join([fmt.format(*head), fmt.format(*("-" * w for w in widths))] + [fmt.format(*r) for r in body])
+
+
+def write_csv(evaluations: Sequence[Evaluation], path: str | Path, per_episode: bool = False) -> Path:
+    """Summary rows (or one row per episode) as CSV."""
+    path = Path(path)
+    if per_episode:
+        rows = [{"policy": ev.name, "env": ev.env_id, "actuators": "ideal" if ev.ideal else "real", "seed": s, **m}
+                for ev in evaluations for s, m in zip(ev.seeds, ev.metrics)]
+    else:
+        rows = summary_rows(evaluations, tuple(METRICS))
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def write_json(evaluations: Sequence[Evaluation], path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
+    path = Path(path)
+    data = {**dict(extra or {}), "evaluations": [ev.to_dict() for ev in evaluations]}
+    path.write_text(json.dumps(_jsonable(data), indent=2))
+    return path
+
+
+def save_trajectories(evaluations: Sequence[Evaluation], path: str | Path) -> Path:
+    """Every trajectory as arrays in one ``.npz`` (keys ``<eval index>/<seed>/<name>``)."""
+    arrays = {}
+    for i, ev in enumerate(evaluations):
+        for tr in ev.trajectories:
+            arrays.update(tr.arrays(prefix=f"{i}/{tr.seed}/"))
+    np.savez_compressed(path, **arrays)
+    return Path(path)
+
+
+# ----- figures -----------------------------------------------------------------------------
+def _label(ev: Evaluation) -> str:
+    return f"{ev.name} ({'ideal' if ev.ideal else 'real'})"
+
+
+def plot_time_histories(evaluations: Sequence[Evaluation], path: str | Path, episode: int = 0,
+                        title: str | None = None) -> Path:
+    """w(l/2), theta_dot, V and tau over time for one episode of each evaluation."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    for ev in evaluations:
+        tr = ev.trajectories[min(episode, len(ev.trajectories) - 1)]
+        line, = axes[0].plot(tr.t, tr.w_mid * 1e3, lw=1.1, label=_label(ev))
+        axes[1].plot(tr.t, tr.theta_dot, lw=1.1, color=line.get_color())
+        axes[2].step(tr.t, tr.voltage, where="pre", lw=0.9, color=line.get_color())
+        axes[3].step(tr.t, tr.torque, where="pre", lw=0.9, color=line.get_color())
+    if evaluations:
+        tr0 = evaluations[0].trajectories[min(episode, len(evaluations[0].trajectories) - 1)]
+        axes[1].plot(tr0.t, tr0.omega_ref, "k--", lw=0.8, label="omega_ref")
+        axes[1].legend(loc="best", fontsize=8)
+    for ax, lab in zip(axes, ["w(l/2) [mm]", "crank speed [rad/s]", "voltage V [V]", "torque tau [N m]"]):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    fig.suptitle(title or f"time histories, seed {evaluations[0].seeds[min(episode, len(evaluations[0].seeds) - 1)]}"
+                 if evaluations else "time histories")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_phase_plane(evaluations: Sequence[Evaluation], path: str | Path, episode: int = 0) -> Path:
+    """Phase plane (q_1, q_1_dot) of one episode of each evaluation (paper Figs. 4, 11)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for ev in evaluations:
+        tr = ev.trajectories[min(episode, len(ev.trajectories) - 1)]
+        ax.plot(tr.q[:, 0] * 1e3, tr.q_dot[:, 0] * 1e3, lw=0.9, label=_label(ev))
+        ax.plot(tr.q[-1, 0] * 1e3, tr.q_dot[-1, 0] * 1e3, "o", ms=3, color=ax.lines[-1].get_color())
+    ax.set_xlabel("q_1 [mm]")
+    ax.set_ylabel("dq_1/dt [mm/s]")
+    ax.set_title("phase plane of q_1")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def _short_env(env_id: str) -> str:
+    name = task_id(env_id)
+    return {"SliderCrank-v0": "v0", "SliderCrankConstantSpeed-v0": "const. speed"}[name]
+
+
+def plot_metric_bars(evaluations: Sequence[Evaluation], path: str | Path,
+                     metrics: Sequence[str] = ("rms_w_mm", "speed_err_pct", "saturation", "chattering")) -> Path:
+    """Grouped bar chart, mean with 95 % CI whiskers: one group per (env, actuators), one
+    coloured bar per policy, one panel per metric."""
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple[str, str], list[Evaluation]] = {}
+    for ev in evaluations:
+        groups.setdefault((_short_env(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
+    names = list(dict.fromkeys(ev.name for ev in evaluations))
+    colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    width = 0.8 / max(len(evs) for evs in groups.values())
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.4), squeeze=False)
+    for ax, k in zip(axes[0], metrics):
+        for g, evs in enumerate(groups.values()):
+            for j, ev in enumerate(evs):
+                s = ev.summary()[k]
+                x = g - 0.4 + width * (j + 0.5)
+                ax.bar(x, s["mean"], width, yerr=np.nan_to_num(s["ci95"]), capsize=2, color=colors[ev.name],
+                       label=ev.name)
+        ax.set_xticks(range(len(groups)), [f"{e}\n{a}" for e, a in groups], fontsize=8)
+        ax.set_title(f"{METRICS[k][1]} [{METRICS[k][0]}]", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    handles = {h.get_label(): h for h in axes[0][0].containers}
+    fig.legend([handles[n] for n in names if n in handles], [n for n in names if n in handles],
+               loc="upper center", ncol=min(len(names), 8), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
