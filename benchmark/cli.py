@@ -17,6 +17,10 @@ COMMANDS = {
     "compare": ("benchmark.compare", "evaluate the shipped agents and every baseline on the same seeds; write results/"),
     "train": ("agents.train", "train a PPO or SAC agent (stable-baselines3) from a config file"),
     "reproduce": ("reproduction.cli", "regenerate the seed paper's studies as figures plus REPORT.md"),
+    "frequency-response": ("benchmark.frequency_response",
+                           "steady-state RMS / peak w(l/2) of every policy against the crank speed"),
+    "robustness": ("benchmark.robustness", "every policy on a grid of perturbed plants, sensor noise and delays"),
+    "sweep": ("benchmark.sweep", "a grid of trainings (algorithms x tasks x options x seeds) as Ray Tune trials"),
 }
 
 
