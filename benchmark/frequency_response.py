@@ -1,0 +1,451 @@
+"""``slidercrank frequency-response``: steady-state RMS and peak w(l/2) of every policy
+against the crank speed Omega = omega_ref / omega_1 (the closed-loop counterpart of the
+paper's frequency-response figure).
+
+Protocol (:class:`SteadyState`). Every speed of the grid is one env, made with
+``gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point",
+omega_ref=Omega, max_episode_steps=None)`` and reset with one seed; the envs of all
+speeds run in lockstep, so that the policy gets one batch of observations (one row per
+speed) per control step. Each run lasts the settling time plus the longest measurement
+window; the metrics are taken over the last whole crank periods of each speed's run:
+
+* settling: the rod's free transient decays as exp(-zeta omega_1 t); ``settle_decays``
+  time constants 1/(zeta omega_1) leave exp(-settle_decays) of it (5: under 1 %; on
+  the paper rod zeta omega_1 = 0.31 1/s, 16 s). Feedback that damps the rod only
+  shortens the transient; the envs start on the open-loop orbit ("at_speed").
+* window: the fewest whole crank periods 2 pi / omega_ref covering ``min_window_s``,
+  rounded to control steps, ending at the last step.
+* metrics: ``rms_w_mm`` and ``peak_w_mm`` over the window; on ``SliderCrank-v0`` also the
+  RMS speed error (theta_dot - omega_ref) / omega_ref [%] and the mean speed / omega_ref.
+* failures: an env that terminates (|w| > l/10 or divergence) stops there; its metrics
+  are taken over the window before and including the failing step, it is flagged
+  ``failed`` (a cross on the figure) and kept in every output.
+
+Reference curves: ``open-loop (rod)``, the steady response of the rod itself at the
+imposed crank speed and zero voltage, integrated with the compiled model over the same
+settling time and window with no failure bound (so the resonance peaks show, beyond the
+env's l/10 limit); and the periodic optimum (``baselines.optimum.periodic_optimum``)
+where that module exists. On ``SliderCrank-v0`` the x-axis is the *reference* speed.
+
+Writes under ``--out`` (default ``results/frequency_response``): ``frequency_response.csv``
+(one row per policy and speed), ``frequency_response.json`` (protocol, command, notices,
+curves) and ``frequency_response.png``.
+
+    slidercrank frequency-response
+    slidercrank frequency-response --env SliderCrank-v0 --policies pi-dvf fl --speeds 0.1:0.6:0.05
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shlex
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slidercrank_env.envs.config import CONSTANT_SPEED, TASK_IDS, W_FAIL_PER_LENGTH, env_config, nominal_params, task_id
+
+from .evaluate import _json_arg
+from .policy_sets import PolicyEntry, batched, select, task_kwargs
+
+OPEN_LOOP_REFERENCE = "open-loop (rod)"
+OPTIMUM_REFERENCE = "periodic optimum"
+COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "rms_w_mm", "peak_w_mm", "failed",
+           "failure_time_s", "window_s", "periods", "speed_err_pct", "mean_speed_ratio")
+
+
+def default_speeds() -> np.ndarray:
+    """0.1 .. 1.1 in steps of 0.05, with steps of 0.01 over the resonances near 1/2
+    (0.40-0.60) and 1 (0.88-1.10)."""
+    grid = np.concatenate([np.arange(0.10, 1.1001, 0.05), np.arange(0.40, 0.6001, 0.01),
+                           np.arange(0.88, 1.1001, 0.01)])
+    return np.unique(np.round(grid, 4))
+
+
+def parse_speeds(text: str) -> np.ndarray:
+    """``"LO:HI:STEP"`` (HI included) or a comma list ``"0.2,0.4"`` of Omega values."""
+    try:
+        if ":" in text:
+            lo, hi, step = (float(x) for x in text.split(":"))
+            if not step > 0 or hi < lo:
+                raise ValueError
+            values = np.arange(lo, hi + step * 1e-6, step)
+        else:
+            values = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise ValueError(f"speeds must be LO:HI:STEP with STEP > 0 and HI >= LO, or a comma list, got {text!r}") from None
+    values = np.unique(np.round(values, 6))
+    if values.size == 0 or not np.all(np.isfinite(values)) or values.min() <= 0 or values.max() > 5:
+        raise ValueError(f"speeds must lie in (0, 5] (Omega = omega_ref / omega_1), got {text!r}")
+    return values
+
+
+@dataclass(frozen=True)
+class SteadyState:
+    """How long each speed runs and over which window it is measured (module docstring).
+
+    ``settle_decays``: settling time in rod time constants 1/(zeta omega_1);
+    ``max_settle_s``: its cap (an undamped rod never settles); ``min_window_s``: the window
+    covers whole crank periods, at least this long; ``seed``: the reset seed of every env."""
+
+    settle_decays: float = 5.0
+    max_settle_s: float = 60.0
+    min_window_s: float = 4.0
+    seed: int = 1000
+
+    def __post_init__(self):
+        for name in ("settle_decays", "max_settle_s", "min_window_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+
+    def settle_s(self, zeta: float, omega_1: float) -> float:
+        decay = zeta * omega_1
+        return min(self.settle_decays / decay, self.max_settle_s) if decay > 0 else self.max_settle_s
+
+    def windows(self, omegas: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(window steps, whole crank periods) per speed omegas [rad/s]."""
+        period = 2 * math.pi / np.asarray(omegas, dtype=np.float64)
+        periods = np.ceil(self.min_window_s / period - 1e-9)
+        return np.maximum(1, np.round(periods * period / dt)).astype(int), periods.astype(int)
+
+
+@dataclass
+class Curve:
+    """One policy's (or reference's) metrics over the speed grid (arrays over speeds)."""
+
+    name: str
+    kind: str
+    omega_ratio: np.ndarray
+    rms_w_mm: np.ndarray
+    peak_w_mm: np.ndarray
+    failed: np.ndarray
+    failure_time_s: np.ndarray
+    speed_err_pct: np.ndarray
+    mean_speed_ratio: np.ndarray
+    note: str = ""
+
+    def rows(self, env_id: str, omega_1: float, window_s: np.ndarray, periods: np.ndarray) -> list[dict]:
+        return [{"policy": self.name, "kind": self.kind, "env": env_id, "omega_ratio": float(om),
+                 "omega_ref_rad_s": float(om * omega_1), "rms_w_mm": float(self.rms_w_mm[i]),
+                 "peak_w_mm": float(self.peak_w_mm[i]), "failed": int(self.failed[i]),
+                 "failure_time_s": float(self.failure_time_s[i]), "window_s": float(window_s[i]),
+                 "periods": int(periods[i]), "speed_err_pct": float(self.speed_err_pct[i]),
+                 "mean_speed_ratio": float(self.mean_speed_ratio[i])} for i, om in enumerate(self.omega_ratio)]
+
+
+# ----- the closed-loop sweep ------------------------------------------------------------------
+def _make_envs(env_id: str, env_kwargs: dict, ratios: np.ndarray) -> list:
+    import gymnasium as gym
+
+    import slidercrank_env  # noqa: F401  (registers the ids)
+
+    return [gym.make_vec(env_id, num_envs=1, vectorization_mode="vector_entry_point", max_episode_steps=None,
+                         **{**env_kwargs, "omega_ref": float(om)}) for om in ratios]
+
+
+def sweep_policy(policy, env_id: str, env_kwargs: dict, ratios: np.ndarray, protocol: SteadyState,
+                 name: str = "policy", kind: str = "policy", bar=None) -> Curve:
+    """Run ``policy`` at every speed of ``ratios`` in lockstep; its steady-state :class:`Curve`."""
+    envs = _make_envs(env_id, env_kwargs, ratios)
+    try:
+        core = envs[0].unwrapped
+        p, dt = core.params, float(core.dt)
+        omegas = np.asarray(ratios, dtype=np.float64) * p.omega_1
+        window, _periods = protocol.windows(omegas, dt)
+        total = math.ceil(protocol.settle_s(p.zeta, p.omega_1) / dt) + int(window.max())
+        w, speed, end = _lockstep(policy, envs, total, protocol.seed, bar)
+    finally:
+        for env in envs:
+            env.close()
+    return _measure(name, kind, ratios, omegas, w, speed, end, window, dt, task_id(env_id) != CONSTANT_SPEED)
+
+
+def _lockstep(policy, envs: list, total: int, seed: int, bar):
+    """Step the envs together for ``total`` steps (an env stops at its termination);
+    returns w_mid and theta_dot (total, K) and each env's number of steps run."""
+    K = len(envs)
+    obs = np.concatenate([env.reset(seed=seed)[0] for env in envs])
+    policy = batched(policy, obs)
+    w, speed = np.full((total, K), np.nan), np.full((total, K), np.nan)
+    end = np.full(K, total)
+    alive = list(range(K))
+    state, start = None, np.ones(K, dtype=bool)
+    for k in range(total):
+        action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+        action = np.asarray(action, dtype=np.float32).reshape(K, -1)
+        start = np.zeros(K, dtype=bool)
+        still = []
+        for b in alive:
+            o, _r, terminated, _truncated, info = envs[b].step(action[b:b + 1])
+            obs[b] = o[0]
+            w[k, b], speed[k, b] = info["w_mid"][0], info["theta_dot"][0]
+            if terminated[0]:
+                end[b] = k + 1
+            else:
+                still.append(b)
+        alive = still
+        if bar is not None and (k + 1) % 50 == 0:
+            bar.update(50)
+        if not alive:
+            break
+    return w, speed, end
+
+
+def _measure(name, kind, ratios, omegas, w, speed, end, window, dt, free_crank: bool) -> Curve:
+    K = len(ratios)
+    out = {key: np.full(K, np.nan) for key in ("rms", "peak", "err", "mean")}
+    for b in range(K):
+        stop = int(end[b])
+        seg = slice(max(0, stop - int(window[b])), stop)
+        wb = w[seg, b] * 1e3
+        out["rms"][b] = math.sqrt(float(np.mean(wb**2)))
+        out["peak"][b] = float(np.max(np.abs(wb)))
+        if free_crank:
+            err = speed[seg, b] - omegas[b]
+            out["err"][b] = 100 * math.sqrt(float(np.mean(err**2))) / omegas[b]
+            out["mean"][b] = float(np.mean(speed[seg, b])) / omegas[b]
+        else:
+            out["err"][b], out["mean"][b] = 0.0, 1.0
+    failed = end < w.shape[0]
+    fail_t = np.where(failed, end * dt, np.nan)
+    return Curve(name, kind, np.asarray(ratios, dtype=np.float64), out["rms"], out["peak"], failed, fail_t,
+                 out["err"], out["mean"])
+
+
+# ----- reference curves ----------------------------------------------------------------------
+def open_loop_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, protocol: SteadyState) -> Curve:
+    """The rod's steady response at imposed crank speeds and zero voltage, from a straight
+    rod at theta = 0, with the compiled model (no failure bound; a run whose deflection
+    exceeds the rod length is marked diverged: ``failed`` with NaN metrics)."""
+    from slidercrank_env.physics import SliderCrankModel, advance, substeps
+
+    cfg = env_config(env_id, **env_kwargs)
+    p = nominal_params(cfg)
+    model, dt = SliderCrankModel(p), cfg["dt"]
+    omegas = np.asarray(ratios, dtype=np.float64) * p.omega_1
+    window, _ = protocol.windows(omegas, dt)
+    total = math.ceil(protocol.settle_s(p.zeta, p.omega_1) / dt) + int(window.max())
+    N, K = p.n_modes + 1, len(ratios)
+    Y = np.zeros((2 * N, K))
+    Y[N] = omegas
+    zero, torque = np.zeros(K), np.empty(K)
+    n_sub = max(substeps(model, dt), math.ceil(omegas.max() * dt / 0.15 - 1e-9))
+    w = np.empty((total, K))
+    for k in range(total):
+        advance(model, Y, zero, zero, dt, n_sub, True, torque)
+        w[k] = p.midspan_shape @ Y[1:N]
+    diverged = ~np.all(np.isfinite(w), axis=0) | (np.nanmax(np.abs(w), axis=0) > p.l)
+    w[:, diverged] = np.nan
+    curve = _measure(OPEN_LOOP_REFERENCE, "reference", ratios, omegas, w, w, np.full(K, total), window, dt, False)
+    curve.failed = diverged
+    curve.speed_err_pct[:] = np.nan
+    curve.mean_speed_ratio[:] = np.nan
+    curve.note = "prescribed crank speed, zero voltage, no failure bound (compiled model)"
+    return curve
+
+
+def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray) -> tuple[Curve | None, str]:
+    """The periodic optimum per speed (``baselines.optimum.periodic_optimum``), or a notice."""
+    try:
+        from baselines.optimum import periodic_optimum
+    except ImportError:
+        return None, f"{OPTIMUM_REFERENCE}: baselines.optimum.periodic_optimum is not available, curve skipped"
+    K = len(ratios)
+    rms, peak = np.full(K, np.nan), np.full(K, np.nan)
+    for i, om in enumerate(ratios):
+        result = periodic_optimum(float(om), {**env_kwargs, "omega_ref": float(om)})
+        rms[i], peak[i] = float(result["rms_w_mm"]), float(result["peak_w_mm"])
+    nan = np.full(K, np.nan)
+    return Curve(OPTIMUM_REFERENCE, "reference", np.asarray(ratios, dtype=np.float64), rms, peak,
+                 np.zeros(K, dtype=bool), nan, nan.copy(), nan.copy(), note=f"env {task_id(env_id)}"), ""
+
+
+# ----- outputs -------------------------------------------------------------------------------
+def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np.ndarray, protocol: SteadyState,
+                  out: Path, notices: list[str], command: str) -> list[Path]:
+    cfg = env_config(env_id, **env_kwargs)
+    p = nominal_params(cfg)
+    window, periods = protocol.windows(np.asarray(ratios) * p.omega_1, cfg["dt"])
+    window_s = window * cfg["dt"]
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [row for c in curves for row in c.rows(task_id(env_id), p.omega_1, window_s, periods)]
+    csv_path, json_path, png_path = (out / f"frequency_response.{ext}" for ext in ("csv", "json", "png"))
+    with open(csv_path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        writer.writeheader()
+        writer.writerows(rows)
+    settle = protocol.settle_s(p.zeta, p.omega_1)
+    data = {"command": command, "env": task_id(env_id), "env_kwargs": env_kwargs, "omega_1_rad_s": p.omega_1,
+            "protocol": {**asdict(protocol), "settle_s": settle, "dt": cfg["dt"],
+                         "definition": "RMS and peak |w(l/2)| over the last whole crank periods (at least "
+                                       "min_window_s) after settle_s = settle_decays / (zeta omega_1); a failed "
+                                       "run is measured over the window ending at its failure"},
+            "notices": notices, "omega_ratio": [float(x) for x in ratios],
+            "curves": [{"name": c.name, "kind": c.kind, "note": c.note,
+                        **{k: _listed(getattr(c, k)) for k in ("rms_w_mm", "peak_w_mm", "failed", "failure_time_s",
+                                                               "speed_err_pct", "mean_speed_ratio")}}
+                       for c in curves]}
+    json_path.write_text(json.dumps(data, indent=2))
+    plot(curves, png_path, env_id, p.l * 1e3)
+    return [csv_path, json_path, png_path]
+
+
+def _listed(a: np.ndarray) -> list:
+    return [None if isinstance(x, float) and not math.isfinite(x) else x for x in np.asarray(a).tolist()]
+
+
+def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
+    """RMS and peak w(l/2) against Omega (and the speed error on SliderCrank-v0); failed
+    runs are crosses at the value measured up to the failure; speeds at which the rod
+    reference diverged are triangles at the rod length ``rod_mm``."""
+    fail_mm = W_FAIL_PER_LENGTH * rod_mm
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    free = task_id(env_id) != CONSTANT_SPEED
+    panels = [("rms_w_mm", "RMS w(l/2) [mm]"), ("peak_w_mm", "peak |w(l/2)| [mm]")]
+    if free:
+        panels.append(("speed_err_pct", "RMS speed error [%]"))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.3 * len(panels)), sharex=True)
+    styles = {OPEN_LOOP_REFERENCE: dict(color="k", ls="--", lw=1.2), OPTIMUM_REFERENCE: dict(color="k", ls=":", lw=1.6)}
+    policy_index = 0
+    for c in curves:
+        if c.kind == "reference":
+            style = styles.get(c.name, dict(color="grey", ls="-."))
+        else:
+            style = dict(color=f"C{policy_index % 10}", ls="-", lw=1.1, marker="o", ms=2.5)
+            policy_index += 1
+        for ax, (key, _label) in zip(axes, panels):
+            y = getattr(c, key)
+            if c.kind == "reference" and key == "speed_err_pct":
+                continue
+            ax.plot(c.omega_ratio, np.where(c.failed, np.nan, y), label=c.name, **style)
+            if c.kind != "reference" and c.failed.any():
+                ax.plot(c.omega_ratio[c.failed], y[c.failed], "x", color=style["color"], ms=7, mew=1.6)
+        if c.kind == "reference" and c.failed.any():
+            axes[0].plot(c.omega_ratio[c.failed], np.full(int(c.failed.sum()), rod_mm), "^", color="k", ms=5,
+                         label=f"{c.name}: diverged (> l)")
+    axes[1].axhline(fail_mm, color="r", lw=0.8, alpha=0.6)
+    axes[1].text(axes[1].get_xlim()[0], fail_mm, " failure bound l/10", color="r", fontsize=7, va="bottom")
+    for ax, (key, label) in zip(axes, panels):
+        ax.set_ylabel(label)
+        if key != "speed_err_pct":
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+    axes[-1].set_xlabel("Omega = omega_ref / omega_1" + (" (reference speed)" if free else ""))
+    axes[0].legend(fontsize=7, ncol=3, loc="upper left")
+    axes[0].set_title(f"steady-state frequency response, {task_id(env_id)} (x: failed, value up to the failure)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ----- CLI -----------------------------------------------------------------------------------
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
+                        help="baseline names and/or agent folders (a run folder, or a folder of seed runs: its "
+                             "median seed); default: every applicable baseline and the shipped agents of the task")
+    parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
+                        help=f"env id (default {CONSTANT_SPEED}; on SliderCrank-v0 the x-axis is the reference speed)")
+    parser.add_argument("--speeds", default=None, metavar="LO:HI:STEP",
+                        help="Omega grid, LO:HI:STEP or a comma list (default 0.1-1.1 by 0.05, by 0.01 over "
+                             "0.40-0.60 and 0.88-1.10)")
+    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
+                        help='task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\' (omega_ref is the grid)')
+    parser.add_argument("--settle-decays", type=float, default=SteadyState.settle_decays,
+                        help="settling time in rod time constants 1/(zeta omega_1) (default 5)")
+    parser.add_argument("--window", type=float, default=SteadyState.min_window_s,
+                        help="shortest measurement window [s], rounded up to whole crank periods (default 4)")
+    parser.add_argument("--no-references", action="store_true", help="skip the open-loop and optimum curves")
+    parser.add_argument("--out", type=Path, default=Path("results/frequency_response"),
+                        help="output folder (default results/frequency_response)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
+    try:
+        return _run(args)
+    except ValueError as err:
+        print(f"slidercrank frequency-response: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    env_id = task_id(args.env)
+    env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
+    ratios = default_speeds() if args.speeds is None else parse_speeds(args.speeds)
+    protocol = SteadyState(settle_decays=args.settle_decays, min_window_s=args.window)
+    entries, notices = select(args.policies, env_id, env_kwargs)
+    curves = sweep_entries(entries, env_id, ratios, protocol, task_kwargs(env_kwargs), progress=not args.no_progress)
+    if not args.no_references:
+        curves.append(open_loop_reference(env_id, task_kwargs(env_kwargs), ratios, protocol))
+        optimum, notice = optimum_reference(env_id, env_kwargs, ratios)
+        if optimum is not None:
+            curves.append(optimum)
+        if notice:
+            notices.append(notice)
+    command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    paths = write_outputs(curves, env_id, env_kwargs, ratios, protocol, args.out, notices, command)
+    for notice in notices:
+        print(f"notice: {notice}")
+    print(summary_text(curves))
+    print(f"\nwrote {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def sweep_entries(entries: list[PolicyEntry], env_id: str, ratios: np.ndarray, protocol: SteadyState,
+                  env_kwargs: dict | None = None, progress: bool = True) -> list[Curve]:
+    """Every policy's :class:`Curve`, one progress bar over policies x control steps."""
+    from tqdm.auto import tqdm
+
+    cfg = env_config(env_id, **dict(env_kwargs or {}))
+    p = nominal_params(cfg)
+    window, _ = protocol.windows(np.asarray(ratios) * p.omega_1, cfg["dt"])
+    steps = math.ceil(protocol.settle_s(p.zeta, p.omega_1) / cfg["dt"]) + int(window.max())
+    curves = []
+    with tqdm(total=steps * len(entries), desc="frequency response", unit="step", disable=not progress,
+              mininterval=1.0) as bar:
+        for entry in entries:
+            bar.set_postfix_str(entry.name)
+            done = bar.n
+            policy = entry.build(env_id)
+            curve = sweep_policy(policy, env_id, entry.env_kwargs, ratios, protocol, entry.name, entry.kind, bar)
+            curve.note = entry.note
+            bar.n = done + steps
+            bar.refresh()
+            curves.append(curve)
+    return curves
+
+
+def summary_text(curves: list[Curve]) -> str:
+    """One line per curve: mean RMS over the grid, its worst speed, failures."""
+    lines = [f"{'policy':<28} {'mean RMS [mm]':>13} {'max RMS [mm]':>12} {'at Omega':>8} {'failed':>6}"]
+    for c in curves:
+        ok = np.isfinite(c.rms_w_mm) & ~c.failed
+        mean = float(np.mean(c.rms_w_mm[ok])) if ok.any() else math.nan
+        i = int(np.nanargmax(c.rms_w_mm)) if np.isfinite(c.rms_w_mm).any() else 0
+        lines.append(f"{c.name:<28} {mean:>13.3f} {c.rms_w_mm[i]:>12.3f} {c.omega_ratio[i]:>8.3f} "
+                     f"{int(c.failed.sum()):>3}/{len(c.failed)}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="slidercrank frequency-response")
+    configure_parser(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

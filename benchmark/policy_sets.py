@@ -1,0 +1,186 @@
+"""Which policies a benchmark sweep runs, with which env kwargs, and how each is built.
+
+Shared by ``slidercrank frequency-response`` and ``slidercrank robustness``. A spec is a
+baseline name (``baselines.BASELINES``: ``mpc`` and ``optimum`` take part once they are
+registered there) or a trained agent: a run folder holding ``model.zip`` + ``meta.json``,
+or a folder of seed runs ``NAME/seed0 .. NAME/seedK`` (multi-seed training), of which the
+median seed is run (:func:`agent_run`).
+
+A sweep varies the operating point or the plant itself, so the keys that describe a
+*training distribution* (:data:`DISTRIBUTION_KEYS`) are removed from an agent's recorded
+env kwargs; the rest (actuators, observation, modes...) define the task it was trained
+for and are kept.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from slidercrank_env.envs.config import task_id
+
+#: gym.make kwargs that describe the distribution of episodes, not the task.
+DISTRIBUTION_KEYS = ("omega_ref", "omega_ref_range", "randomize", "obs_noise", "action_delay")
+
+
+def task_kwargs(env_kwargs: dict | None) -> dict:
+    """``env_kwargs`` without the :data:`DISTRIBUTION_KEYS`."""
+    return {k: v for k, v in dict(env_kwargs or {}).items() if k not in DISTRIBUTION_KEYS}
+
+
+def seed_runs(folder: Path) -> list[Path]:
+    """The run folders ``seed*`` in ``folder`` that hold a model (sorted by seed number)."""
+    runs = [p for p in Path(folder).glob("seed*") if (p / "model.zip").is_file() and (p / "meta.json").is_file()]
+
+    def number(p: Path) -> int:
+        digits = p.name[4:]
+        return int(digits) if digits.isdigit() else 10**9
+
+    return sorted(runs, key=lambda p: (number(p), p.name))
+
+
+def is_agent_folder(path: str | Path) -> bool:
+    """A run folder (model.zip) or a folder of seed runs."""
+    p = Path(path)
+    return (p / "model.zip").is_file() or (p.is_dir() and bool(seed_runs(p)))
+
+
+def agent_run(folder: str | Path) -> tuple[Path, str]:
+    """(run folder to evaluate, how it was chosen) for an agent spec.
+
+    A folder of seed runs gives its median seed through ``benchmark.stats.median_seed_run``
+    when that module provides it, else its first seed run."""
+    p = Path(folder)
+    if p.suffix == ".zip":
+        p = p.parent
+    if (p / "model.zip").is_file():
+        return p, "run folder"
+    runs = seed_runs(p)
+    if not runs:
+        raise ValueError(f"policies: {folder} holds neither model.zip nor seed*/model.zip")
+    try:
+        from . import stats
+    except ImportError:
+        stats = None
+    picker = getattr(stats, "median_seed_run", None)
+    if picker is not None:
+        return Path(picker(p)), "median seed"
+    return runs[0], "first seed run (no median-seed picker available)"
+
+
+def _agent_folders(root: Path | None = None) -> list[Path]:
+    base = Path(root) if root is not None else Path(__file__).resolve().parent.parent / "agents" / "trained"
+    return sorted(p for p in base.glob("*") if is_agent_folder(p))
+
+
+@dataclass
+class PolicyEntry:
+    """One policy of a sweep: its display name, spec, env kwargs and how it was chosen."""
+
+    name: str
+    spec: str
+    kind: str                         # "baseline" or "agent"
+    env_kwargs: dict = field(default_factory=dict)
+    note: str = ""
+
+    def build(self, env_id: str, env_kwargs: dict | None = None):
+        """The policy object (a baseline planned on the nominal plant of ``env_kwargs``,
+        default this entry's own, or the loaded agent)."""
+        kwargs = self.env_kwargs if env_kwargs is None else env_kwargs
+        if self.kind == "baseline":
+            import baselines
+
+            return baselines.make(self.spec, env_id, kwargs)
+        from agents.policy import load_agent
+
+        return load_agent(self.spec)
+
+
+def _agent_entry(spec: str, env_id: str, common: dict, explicit: bool) -> PolicyEntry | None:
+    run, how = agent_run(spec)
+    meta = json.loads((run / "meta.json").read_text())
+    if task_id(meta["env_id"]) != task_id(env_id):
+        if explicit:
+            raise ValueError(f"policies: {spec} was trained on {task_id(meta['env_id'])}, not {task_id(env_id)}")
+        return None
+    own = task_kwargs(meta.get("env_kwargs"))
+    if own != common and not explicit:
+        return None
+    folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
+    note = how if run == folder else f"{how}: {run.name}"
+    name = folder.name
+    return PolicyEntry(name=name, spec=str(run), kind="agent", env_kwargs=own, note=note)
+
+
+def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
+           agents_root: Path | None = None) -> tuple[list[PolicyEntry], list[str]]:
+    """The policies of a sweep and the notices about specs left out.
+
+    ``specs=None``: every baseline applicable to ``env_id`` and every shipped agent
+    (``agents/trained``) trained on that task with the same task kwargs. Named baselines
+    that are not registered (``mpc``, ``optimum`` before they exist) are skipped with a
+    notice; an unknown name or an agent of another task raises ``ValueError``."""
+    import baselines
+
+    common = task_kwargs(env_kwargs)
+    applicable = baselines.applicable(env_id, common)
+    notices: list[str] = []
+    entries: list[PolicyEntry] = []
+    explicit = specs is not None
+    if specs is None:
+        specs = applicable + [str(p) for p in _agent_folders(agents_root)]
+    for spec in specs:
+        if spec.endswith(".zip") or is_agent_folder(spec):
+            entry = _agent_entry(spec, env_id, common, explicit)
+            if entry is not None:
+                entries.append(entry)
+        elif spec in applicable:
+            entries.append(PolicyEntry(name=spec, spec=spec, kind="baseline", env_kwargs=common))
+        elif spec in baselines.BASELINES:
+            raise ValueError(f"policies: the baseline {spec!r} does not apply to {task_id(env_id)}")
+        elif spec in ("mpc", "optimum"):
+            notices.append(f"{spec}: not registered in baselines.BASELINES, skipped")
+        else:
+            raise ValueError(f"policies: unknown {spec!r}; baselines are {sorted(baselines.BASELINES)} "
+                             f"or give an agent folder")
+    if not entries:
+        raise ValueError(f"policies: none of {specs} applies to {task_id(env_id)}")
+    return entries, notices
+
+
+class RowwisePolicy:
+    """Batched ``predict`` for a policy that only takes single observations: one call per
+    row, each row with its own state."""
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+        self.name = getattr(policy, "name", type(policy).__name__)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        rows = obs.shape[0]
+        states = [None] * rows if state is None else list(state)
+        starts = np.ones(rows, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool)
+        actions = []
+        for i in range(rows):
+            action, states[i] = self.policy.predict(obs[i], state=states[i], episode_start=starts[i:i + 1],
+                                                    deterministic=deterministic)
+            actions.append(np.asarray(action, dtype=np.float32).reshape(-1))
+        return np.stack(actions), states
+
+
+def batched(policy: Any, observation: np.ndarray):
+    """``policy`` if its ``predict`` takes the batch ``observation`` (B, size) and returns
+    (B, n_actions), else a :class:`RowwisePolicy` around it."""
+    try:
+        action, _state = policy.predict(observation, state=None, episode_start=np.ones(len(observation), dtype=bool),
+                                        deterministic=True)
+        if np.shape(action)[0] == len(observation) and np.ndim(action) == 2:
+            return policy
+    except (ValueError, TypeError, IndexError):
+        pass
+    return RowwisePolicy(policy)

@@ -1,0 +1,143 @@
+"""``slidercrank frequency-response`` on reduced grids: outputs, reference curves, failures."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+import baselines
+from benchmark import frequency_response as F
+from benchmark.cli import main as cli
+from benchmark.policy_sets import RowwisePolicy, agent_run, select
+
+SHORT = F.SteadyState(settle_decays=0.5, min_window_s=0.5)
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
+    out = tmp_path / "fr"
+    rc = cli(["frequency-response", "--policies", "open-loop", "fl", "--speeds", "0.3,0.4,0.5",
+              "--settle-decays", "0.5", "--window", "0.5", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    rows = _rows(out / "frequency_response.csv")
+    assert tuple(rows[0]) == F.COLUMNS
+    names = {r["policy"] for r in rows}
+    assert names == {"open-loop", "fl", F.OPEN_LOOP_REFERENCE}
+    for r in rows:
+        assert np.isfinite(float(r["rms_w_mm"])) and float(r["peak_w_mm"]) >= float(r["rms_w_mm"]) > 0
+    by = {(r["policy"], float(r["omega_ratio"])): r for r in rows}
+    # the open loop's steady orbit at Omega = 0.5 is beyond l/10: a failure, kept and flagged
+    assert by[("open-loop", 0.5)]["failed"] == "1" and float(by[("open-loop", 0.5)]["failure_time_s"]) > 0
+    assert by[("open-loop", 0.3)]["failed"] == "0"
+    assert float(by[("open-loop", 0.5)]["peak_w_mm"]) > 30.0
+    data = json.loads((out / "frequency_response.json").read_text())
+    assert data["omega_ratio"] == [0.3, 0.4, 0.5]
+    assert {c["name"] for c in data["curves"]} == names
+    assert any("periodic optimum" in n for n in data["notices"]) != _has_optimum()
+    assert (out / "frequency_response.png").stat().st_size > 10_000
+
+
+def _has_optimum() -> bool:
+    try:
+        from baselines.optimum import periodic_optimum  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_env_open_loop_settles_onto_the_rod_reference():
+    """Two independent routes to the open-loop steady state: the env (started on the
+    tabulated orbit) and the compiled model from a straight rod. After five decay times the
+    start's transient is under exp(-5) < 1 %."""
+    ratios = np.array([0.3, 0.4])
+    protocol = F.SteadyState(settle_decays=5.0, min_window_s=2.0)
+    env = F.sweep_policy(baselines.make("open-loop", "SliderCrankConstantSpeed-v0"), "SliderCrankConstantSpeed-v0",
+                         {}, ratios, protocol)
+    rod = F.open_loop_reference("SliderCrankConstantSpeed-v0", {}, ratios, protocol)
+    assert not env.failed.any() and not rod.failed.any()
+    np.testing.assert_allclose(env.rms_w_mm, rod.rms_w_mm, rtol=0.01)
+    np.testing.assert_allclose(env.peak_w_mm, rod.peak_w_mm, rtol=0.01)
+
+
+def test_rod_reference_shows_the_resonances_near_one_half_and_one():
+    ratios = np.array([0.3, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7, 0.8])
+    rod = F.open_loop_reference("SliderCrankConstantSpeed-v0", {}, ratios, F.SteadyState(min_window_s=1.0))
+    low = ratios <= 0.6
+    assert ratios[low][np.argmax(rod.rms_w_mm[low])] == 0.5
+    assert rod.rms_w_mm[5] < rod.rms_w_mm[6] < rod.rms_w_mm[7]  # rising towards Omega = 1
+
+
+def test_free_crank_reports_the_speed_error(tmp_path):
+    out = tmp_path / "v0"
+    rc = cli(["frequency-response", "--env", "SliderCrank-v0", "--policies", "pi-dvf", "open-loop",
+              "--speeds", "0.25", "--settle-decays", "0.5", "--window", "0.5", "--no-references",
+              "--out", str(out), "--no-progress"])
+    assert rc == 0
+    rows = {r["policy"]: r for r in _rows(out / "frequency_response.csv")}
+    assert set(rows) == {"pi-dvf", "open-loop"}
+    # the open loop's constant torque c_theta omega_ref cannot hold the speed; the PI loop does
+    assert float(rows["open-loop"]["speed_err_pct"]) > 5 * float(rows["pi-dvf"]["speed_err_pct"]) > 0
+    assert abs(float(rows["pi-dvf"]["mean_speed_ratio"]) - 1) < 0.05
+
+
+def test_rowwise_adapter_equals_the_batched_policy():
+    ratios = np.array([0.2, 0.35])
+    policy = baselines.make("pi-dvf", "SliderCrankConstantSpeed-v0")
+    batched = F.sweep_policy(policy, "SliderCrankConstantSpeed-v0", {}, ratios, SHORT)
+    rowwise = F.sweep_policy(RowwisePolicy(policy), "SliderCrankConstantSpeed-v0", {}, ratios, SHORT)
+    np.testing.assert_array_equal(batched.rms_w_mm, rowwise.rms_w_mm)
+    np.testing.assert_array_equal(batched.peak_w_mm, rowwise.peak_w_mm)
+
+
+def test_default_grid_and_speed_parsing():
+    grid = F.default_speeds()
+    assert grid[0] == pytest.approx(0.1) and grid[-1] == pytest.approx(1.1)
+    steps = np.diff(grid)
+    near = (np.abs(grid[:-1] - 0.5) < 0.05) | (np.abs(grid[:-1] - 1.0) < 0.05)
+    assert steps[near].max() <= 0.0101 and steps[~near].max() >= 0.049
+    np.testing.assert_allclose(F.parse_speeds("0.1:0.3:0.1"), [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(F.parse_speeds("0.4,0.2"), [0.2, 0.4])
+    for bad in ("0.3:0.1:0.1", "0:1:0.5", "a,b", "0.1:1:0"):
+        with pytest.raises(ValueError, match="speeds"):
+            F.parse_speeds(bad)
+    with pytest.raises(ValueError, match="settle_decays"):
+        F.SteadyState(settle_decays=0)
+
+
+def test_unregistered_and_unknown_policies():
+    entries, notices = select(["open-loop", "mpc"], "SliderCrankConstantSpeed-v0")
+    names = [e.name for e in entries]
+    if "mpc" in baselines.BASELINES:
+        assert "mpc" in names
+    else:
+        assert names == ["open-loop"] and "mpc" in notices[0]
+    with pytest.raises(ValueError, match="policies"):
+        select(["no-such-controller"], "SliderCrankConstantSpeed-v0")
+    with pytest.raises(ValueError, match="does not apply"):
+        select(["smc-eq"], "SliderCrank-v0")
+
+
+def test_folder_of_seed_runs_runs_one_seed(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from agents.policy import shipped_agents
+
+    source = next(p for p in shipped_agents() if p.name == "ppo_constant_speed")
+    multi = tmp_path / "ppo_multi"
+    for seed in (0, 1):
+        shutil.copytree(source, multi / f"seed{seed}")
+    run, how = agent_run(multi)
+    assert run.parent == multi and run.name in ("seed0", "seed1") and how
+    entries, _ = select([str(multi)], "SliderCrankConstantSpeed-v0")
+    assert entries[0].name == "ppo_multi" and entries[0].kind == "agent"
+    curve = F.sweep_entries(entries, "SliderCrankConstantSpeed-v0", np.array([0.4]), SHORT, progress=False)[0]
+    assert np.isfinite(curve.rms_w_mm).all() and not curve.failed.any()
+    with pytest.raises(ValueError, match="trained on"):
+        select([str(multi)], "SliderCrank-v0")
