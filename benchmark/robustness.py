@@ -1,0 +1,324 @@
+"""``slidercrank robustness``: every policy on a grid of plants that differ from the nominal one.
+
+The grid (:func:`default_grid`): EI, m_s, zeta, the piezo gain ``free_strain_per_volt`` and
+c_theta one at a time at x0.7 .. x1.3; a few joint corners; sensor noise (``obs_noise``,
+observation units); action delays of 1 and 2 control steps; and the nominal plant, the
+reference. Each condition runs the evaluation protocol
+(:func:`slidercrank_env.evaluation.evaluate`, seeds 1000, 1001, ...).
+
+The task stays the same while the plant changes. A plant is perturbed through the env's
+``randomize`` option with a degenerate range ``[f, f]``: the plant's parameters become
+f times the nominal ones while ``params`` (the nominal plant) stays, so the reference speed
+stays ``omega_ref`` times the *nominal* omega_1 in rad/s and the "at_speed" start is the
+nominal rod's orbit. Every condition, the nominal one included, passes the same
+``randomize`` keys (factor 1 where unperturbed), so all of them draw the same initial
+states from a seed. The controllers are built once per policy on the nominal task: the
+model-based ones plan with their nominal model (``nominal_params`` = the nominal plant),
+and none of them is told about the perturbation, the noise or the delay.
+
+Robustness score (:data:`SCORE_DEFINITION`): the fraction of the perturbed conditions (all
+but the nominal) on which the policy fails in no episode and its mean RMS w(l/2) is at
+most 1.1 times its mean RMS on the nominal plant.
+
+Writes under ``--out`` (default ``results/robustness``): ``robustness.csv`` (one row per
+policy and condition), ``robustness.json``, ``robustness.md`` (summary and a table per
+policy) and ``robustness.png`` (heatmap of the RMS ratio to nominal, failures marked).
+
+    slidercrank robustness
+    slidercrank robustness --env SliderCrank-v0 --policies pi-dvf agents/trained/ppo_slidercrank
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slidercrank_env.envs.config import CONSTANT_SPEED, TASK_IDS, task_id
+
+from .evaluate import _json_arg
+from .policy_sets import PolicyEntry, select, task_kwargs
+
+PERTURBED = ("EI", "m_s", "zeta", "free_strain_per_volt", "c_theta")
+FACTORS = (0.7, 0.8, 0.9, 1.1, 1.2, 1.3)
+NOISE_LEVELS = (0.005, 0.01, 0.03)
+DELAYS = (1, 2)
+TOLERANCE = 0.10
+SCORE_DEFINITION = ("robustness score = fraction of the perturbed conditions (every condition but the nominal "
+                    "plant) on which the policy fails in no episode and its mean RMS w(l/2) is at most "
+                    f"{1 + TOLERANCE:.2f} x its mean RMS on the nominal plant")
+COLUMNS = ("policy", "kind", "env", "condition", "group", "factors", "obs_noise", "action_delay", "episodes",
+           "rms_w_mm", "rms_w_mm_ci95", "peak_w_mm", "speed_err_pct", "failure_rate", "rms_ratio", "ok")
+_SHORT = {"free_strain_per_volt": "piezo", "c_theta": "c_theta", "EI": "EI", "m_s": "m_s", "zeta": "zeta"}
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One plant of the grid: parameter factors (others 1), sensor noise and action delay."""
+
+    name: str
+    group: str
+    factors: dict = field(default_factory=dict)
+    obs_noise: float = 0.0
+    action_delay: int = 0
+
+    def env_kwargs(self, base: dict) -> dict:
+        """``base`` plus this plant: a degenerate ``randomize`` range per perturbed field."""
+        unknown = sorted(set(self.factors) - set(PERTURBED))
+        if unknown:
+            raise ValueError(f"factors: {unknown} are not perturbed fields; valid: {list(PERTURBED)}")
+        randomize = {k: [float(self.factors.get(k, 1.0))] * 2 for k in PERTURBED}
+        return {**base, "randomize": randomize, "obs_noise": float(self.obs_noise),
+                "action_delay": int(self.action_delay)}
+
+    @property
+    def nominal(self) -> bool:
+        return self.group == "nominal"
+
+
+NOMINAL = Condition("nominal", "nominal")
+
+
+def corners() -> list[Condition]:
+    """Joint corners: everything soft and weak, everything stiff and strong, and the two
+    mixed ones that pair a soft rod with a heavy slider and a weak piezo."""
+    lo, hi = 0.7, 1.3
+    specs = {
+        "all x0.7": dict.fromkeys(PERTURBED, lo),
+        "all x1.3": dict.fromkeys(PERTURBED, hi),
+        "soft, heavy, weak piezo": {"EI": lo, "m_s": hi, "free_strain_per_volt": lo},
+        "soft, light damping, weak piezo": {"EI": lo, "zeta": lo, "free_strain_per_volt": lo},
+    }
+    return [Condition(name, "corner", factors) for name, factors in specs.items()]
+
+
+def default_grid(params: tuple[str, ...] = PERTURBED, factors: tuple[float, ...] = FACTORS,
+                 noise: tuple[float, ...] = NOISE_LEVELS, delays: tuple[int, ...] = DELAYS,
+                 with_corners: bool = True) -> list[Condition]:
+    """The nominal plant first, then one-at-a-time factors, corners, noise levels, delays."""
+    grid = [NOMINAL]
+    for name in params:
+        if name not in PERTURBED:
+            raise ValueError(f"params: {name!r} is not perturbed here; valid: {list(PERTURBED)}")
+        grid += [Condition(f"{_SHORT[name]} x{f:g}", name, {name: float(f)}) for f in factors]
+    if with_corners:
+        grid += corners()
+    grid += [Condition(f"noise {s:g}", "noise", obs_noise=float(s)) for s in noise]
+    grid += [Condition(f"delay {d}", "delay", action_delay=int(d)) for d in delays]
+    return grid
+
+
+@dataclass
+class PolicyResult:
+    """A policy's summary per condition (in grid order)."""
+
+    entry: PolicyEntry
+    rows: list[dict]
+
+    @property
+    def nominal_rms(self) -> float:
+        return next(r["rms_w_mm"] for r in self.rows if r["group"] == "nominal")
+
+    @property
+    def score(self) -> float:
+        perturbed = [r for r in self.rows if r["group"] != "nominal"]
+        return float(np.mean([r["ok"] for r in perturbed])) if perturbed else math.nan
+
+
+def evaluate_policy(entry: PolicyEntry, env_id: str, grid: list[Condition], omega_ref: float, seeds: list[int],
+                    bar=None) -> PolicyResult:
+    """One policy on every condition (the policy built once, on the nominal task)."""
+    from slidercrank_env import evaluation as E
+
+    if not any(c.nominal for c in grid):
+        raise ValueError("grid: needs the nominal condition (the reference of the RMS ratio)")
+    policy = entry.build(env_id)
+    base = {**entry.env_kwargs, "omega_ref": float(omega_ref)}
+    rows = []
+    for cond in grid:
+        ev = E.evaluate(policy, env_id, cond.env_kwargs(base), seeds=seeds, name=entry.name)
+        s = ev.summary()
+        rows.append({"policy": entry.name, "kind": entry.kind, "env": task_id(env_id), "condition": cond.name,
+                     "group": cond.group, "factors": json.dumps(cond.factors, sort_keys=True),
+                     "obs_noise": cond.obs_noise, "action_delay": cond.action_delay, "episodes": len(seeds),
+                     "rms_w_mm": s["rms_w_mm"]["mean"], "rms_w_mm_ci95": s["rms_w_mm"]["ci95"],
+                     "peak_w_mm": s["peak_w_mm"]["mean"], "speed_err_pct": s["speed_err_pct"]["mean"],
+                     "failure_rate": s["failed"]["mean"]})
+        if bar is not None:
+            bar.update(1)
+    nominal = next(r["rms_w_mm"] for r, c in zip(rows, grid) if c.nominal)
+    for r in rows:
+        r["rms_ratio"] = r["rms_w_mm"] / nominal if nominal > 0 else math.nan
+        r["ok"] = int(r["failure_rate"] == 0 and r["rms_ratio"] <= 1 + TOLERANCE)
+    return PolicyResult(entry, rows)
+
+
+# ----- outputs -------------------------------------------------------------------------------
+def write_outputs(results: list[PolicyResult], env_id: str, omega_ref: float, seeds: list[int], out: Path,
+                  notices: list[str], command: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"robustness.{ext}" for ext in ("csv", "json", "md", "png")]
+    rows = [r for res in results for r in res.rows]
+    with open(paths[0], "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        writer.writeheader()
+        writer.writerows(rows)
+    data = {"command": command, "env": task_id(env_id), "omega_ref": omega_ref, "seeds": seeds,
+            "score_definition": SCORE_DEFINITION, "notices": notices,
+            "plant_perturbation": "randomize {field: [f, f]}: plant = f x nominal; omega_ref in units of the "
+                                  "nominal omega_1; controllers built on the nominal task",
+            "policies": [{"name": res.entry.name, "kind": res.entry.kind, "spec": res.entry.spec,
+                          "note": res.entry.note, "nominal_rms_w_mm": res.nominal_rms, "score": res.score,
+                          "conditions": res.rows} for res in results]}
+    paths[1].write_text(json.dumps(_finite(data), indent=2))
+    paths[2].write_text(markdown(results, env_id, omega_ref, seeds, command))
+    heatmap(results, paths[3], env_id)
+    return paths
+
+
+def _finite(obj):
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def summary_table(results: list[PolicyResult]) -> list[str]:
+    lines = ["| policy | nominal RMS [mm] | worst RMS ratio | conditions failed | robustness score |", "|---|---|---|---|---|"]
+    for res in results:
+        ratios = [r["rms_ratio"] for r in res.rows if r["group"] != "nominal"]
+        failed = sum(r["failure_rate"] > 0 for r in res.rows if r["group"] != "nominal")
+        worst = max(ratios) if ratios else math.nan
+        lines.append(f"| {res.entry.name} | {res.nominal_rms:.2f} | {worst:.2f} | {failed}/{len(ratios)} | "
+                     f"{res.score:.2f} |")
+    return lines
+
+
+def markdown(results: list[PolicyResult], env_id: str, omega_ref: float, seeds: list[int], command: str) -> str:
+    head = [f"# Robustness on {task_id(env_id)} at Omega = {omega_ref:g} (nominal omega_1)", "",
+            f"Command: `{command}`", "", f"{len(seeds)} episodes per condition (seeds {seeds[0]}..{seeds[-1]}).",
+            "", SCORE_DEFINITION + ".", "", *summary_table(results), ""]
+    for res in results:
+        head += [f"## {res.entry.name}", "", "| condition | RMS w(l/2) [mm] | RMS / nominal | failure rate | ok |",
+                 "|---|---|---|---|---|"]
+        for r in res.rows:
+            ci = r["rms_w_mm_ci95"]
+            rms = f"{r['rms_w_mm']:.2f}" + (f" ± {ci:.2f}" if math.isfinite(ci) else "")
+            head.append(f"| {r['condition']} | {rms} | {r['rms_ratio']:.3f} | {r['failure_rate']:.2f} | "
+                        f"{'yes' if r['ok'] else 'no'} |")
+        head.append("")
+    return "\n".join(head)
+
+
+def heatmap(results: list[PolicyResult], path: Path, env_id: str) -> Path:
+    """RMS / nominal RMS per policy (rows) and condition (columns), on a log colour scale
+    centred on 1; a cross marks a condition with a failed episode, a dot one outside the
+    10 % band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    names = [r["condition"] for r in results[0].rows]
+    ratio = np.array([[r["rms_ratio"] for r in res.rows] for res in results], dtype=float)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.32 * len(names) + 3), 0.45 * len(results) + 2.6))
+    image = ax.imshow(np.clip(ratio, 0.5, 2.0), cmap="RdBu_r", norm=LogNorm(0.5, 2.0), aspect="auto")
+    for i, res in enumerate(results):
+        for j, r in enumerate(res.rows):
+            if r["failure_rate"] > 0:
+                ax.plot(j, i, "x", color="k", ms=7, mew=1.5)
+            elif not r["ok"]:
+                ax.plot(j, i, ".", color="k", ms=4)
+    ax.set_xticks(range(len(names)), names, rotation=75, fontsize=7)
+    ax.set_yticks(range(len(results)), [f"{res.entry.name} (score {res.score:.2f})" for res in results], fontsize=8)
+    bar = fig.colorbar(image, ax=ax, label="RMS w(l/2) / nominal RMS", shrink=0.8)
+    ticks = [0.5, 0.7, 0.9, 1.0, 1.1, 1.4, 2.0]
+    bar.set_ticks(ticks, labels=[f"{t:g}" for t in ticks])
+    bar.minorticks_off()
+    ax.set_title(f"robustness on {task_id(env_id)}: x = failed episode, dot = outside +{TOLERANCE:.0%}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ----- CLI -----------------------------------------------------------------------------------
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
+                        help="baseline names and/or agent folders (a run, or a folder of seed runs: its median "
+                             "seed); default: every applicable baseline and the shipped agents of the task")
+    parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
+                        help=f"env id (default {CONSTANT_SPEED})")
+    parser.add_argument("--omega-ref", type=float, default=0.4,
+                        help="reference speed in units of the NOMINAL omega_1 (default 0.4)")
+    parser.add_argument("--params", nargs="+", default=list(PERTURBED), metavar="FIELD",
+                        help=f"fields perturbed one at a time (default {' '.join(PERTURBED)})")
+    parser.add_argument("--factors", nargs="+", type=float, default=list(FACTORS),
+                        help="factors of the one-at-a-time perturbations (default 0.7 0.8 0.9 1.1 1.2 1.3)")
+    parser.add_argument("--noise", nargs="*", type=float, default=list(NOISE_LEVELS),
+                        help="sensor noise levels, std in observation units (default 0.005 0.01 0.03)")
+    parser.add_argument("--delays", nargs="*", type=int, default=list(DELAYS),
+                        help="action delays in control steps (default 1 2)")
+    parser.add_argument("--no-corners", action="store_true", help="leave out the joint corners")
+    parser.add_argument("--episodes", type=int, default=3, help="episodes per condition (default 3)")
+    parser.add_argument("--seed-start", type=int, default=1000, help="first seed (default 1000)")
+    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
+                        help='task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\'')
+    parser.add_argument("--out", type=Path, default=Path("results/robustness"),
+                        help="output folder (default results/robustness)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
+    try:
+        return _run(args)
+    except ValueError as err:
+        print(f"slidercrank robustness: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    from slidercrank_env import evaluation as E
+
+    env_id = task_id(args.env)
+    grid = default_grid(tuple(args.params), tuple(args.factors), tuple(args.noise), tuple(args.delays),
+                        not args.no_corners)
+    seeds = E.default_seeds(args.episodes, args.seed_start)
+    entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")))
+    results = []
+    with tqdm(total=len(entries) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
+              mininterval=1.0) as bar:
+        for entry in entries:
+            bar.set_postfix_str(entry.name)
+            results.append(evaluate_policy(entry, env_id, grid, args.omega_ref, seeds, bar))
+    command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    paths = write_outputs(results, env_id, args.omega_ref, seeds, args.out, notices, command)
+    for notice in notices:
+        print(f"notice: {notice}")
+    print("\n".join(summary_table(results)))
+    print(f"\n{SCORE_DEFINITION}\nwrote {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="slidercrank robustness")
+    configure_parser(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
