@@ -6,6 +6,11 @@ Each run folder keeps everything needed to redo or audit the run: ``config.json`
 ``command.txt``, ``meta.json`` (algo, env, seed, package version, git commit, wall time),
 ``model.zip``, ``vecnormalize.pkl``, ``checkpoints/``, ``evaluations.npz`` and the learning
 curve (``learning_curve.csv`` and ``.png``).
+
+Residual RL (``--residual NAME``, :mod:`agents.residual`): the agent learns a correction
+added to the baseline NAME's action; the spec (base, scale, observation of the base action)
+is stored as ``"residual"`` in ``config.json`` and ``meta.json``, from which
+:func:`agents.policy.load_agent` rebuilds the base controller.
 """
 
 from __future__ import annotations
@@ -18,7 +23,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -61,7 +65,7 @@ def resolve_config(algo: str, env_id: str, config_file: str | Path | None = None
 
 def _check_config(cfg: dict) -> None:
     known = {"algo", "env_id", "n_envs", "total_timesteps", "normalize", "env_kwargs", "eval",
-             "checkpoint_freq", "hyperparams", "seed", "_doc"}
+             "checkpoint_freq", "hyperparams", "seed", "residual", "_doc"}
     unknown = sorted(set(cfg) - known)
     if unknown:
         raise ValueError(f"unknown config key(s) {unknown}; valid: {sorted(known)}")
@@ -71,6 +75,21 @@ def _check_config(cfg: dict) -> None:
     for key in ("n_envs", "total_timesteps"):
         if not isinstance(cfg[key], int) or cfg[key] < 1:
             raise ValueError(f"{key} must be a positive integer, got {cfg[key]!r}")
+    if cfg.get("residual") is not None:
+        _check_residual(cfg)
+
+
+def _check_residual(cfg: dict) -> None:
+    import baselines
+
+    from .residual import ResidualSpec
+
+    spec = ResidualSpec.from_dict(cfg["residual"])
+    names = baselines.applicable(cfg["env_id"], cfg["env_kwargs"])
+    if spec.base not in names:
+        raise ValueError(f"residual: the baseline {spec.base!r} does not apply to {cfg['env_id']}; "
+                         f"applicable: {names}")
+    cfg["residual"] = spec.to_dict()
 
 
 def _policy_kwargs(raw: dict) -> dict:
@@ -106,11 +125,17 @@ def package_version() -> str:
 
 # ----- environments ------------------------------------------------------------------------
 def make_envs(cfg: dict, seed: int, n_envs: int, training: bool):
-    """SB3 VecEnv of ``n_envs`` monitored envs, wrapped in VecNormalize."""
+    """SB3 VecEnv of ``n_envs`` monitored envs (each in a residual wrapper if the config
+    has a ``residual`` spec), wrapped in VecNormalize."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
-    venv = make_vec_env(cfg["env_id"], n_envs=n_envs, seed=seed, env_kwargs=cfg["env_kwargs"])
+    wrapper = {}
+    if cfg.get("residual") is not None:
+        from .residual import ResidualActionWrapper
+
+        wrapper = {"wrapper_class": ResidualActionWrapper, "wrapper_kwargs": dict(cfg["residual"])}
+    venv = make_vec_env(cfg["env_id"], n_envs=n_envs, seed=seed, env_kwargs=cfg["env_kwargs"], **wrapper)
     norm = dict(cfg["normalize"])
     if not training:
         norm["norm_reward"] = False
@@ -160,9 +185,16 @@ def _callbacks(cfg: dict, run_dir: Path, eval_env, total: int, quiet: bool):
 # ----- training ----------------------------------------------------------------------------
 def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps: int | None = None,
           n_envs: int | None = None, config_file: str | Path | None = None, torch_threads: int = 1,
-          quiet: bool = False, command: str | None = None) -> Path:
-    """Train one agent; returns the run folder."""
-    overrides: dict[str, Any] = {}
+          quiet: bool = False, command: str | None = None, overrides: dict | None = None,
+          residual: dict | None = None) -> Path:
+    """Train one agent; returns the run folder.
+
+    ``overrides`` (config data, merged over ``config_file``) comes before ``timesteps`` and
+    ``n_envs``, which win. ``residual`` (a :class:`~agents.residual.ResidualSpec` dict, e.g.
+    ``{"base": "fl", "scale": 0.5}``) trains a residual agent on top of that baseline."""
+    overrides = deep_merge({}, overrides or {})
+    if residual is not None:
+        overrides["residual"] = dict(residual)
     if timesteps is not None:
         overrides["total_timesteps"] = int(timesteps)
     if n_envs is not None:
@@ -199,6 +231,8 @@ def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps:
             "torch_threads": torch_threads, "package_version": package_version(), "git_commit": git_commit(),
             "python": sys.version.split()[0], "torch": torch.__version__,
             "stable_baselines3": __import__("stable_baselines3").__version__}
+    if cfg.get("residual") is not None:
+        meta["residual"] = cfg["residual"]
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=2))
     write_learning_curve(run_dir)
     train_env.close()
@@ -234,6 +268,17 @@ def write_learning_curve(run_dir: Path) -> None:
     plt.close(fig)
 
 
+def _residual_arg(args: argparse.Namespace) -> dict | None:
+    if args.residual is None:
+        if args.residual_scale is not None:
+            raise ValueError("--residual-scale needs --residual NAME")
+        return None
+    spec = {"base": args.residual}
+    if args.residual_scale is not None:
+        spec["scale"] = args.residual_scale
+    return spec
+
+
 # ----- CLI ---------------------------------------------------------------------------------
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algo", choices=["ppo", "sac"], required=True, help="learning algorithm")
@@ -246,14 +291,22 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="run folder (default runs/ENV_ALGO_sSEED)")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: fastest for small MLPs)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--residual", default=None, metavar="NAME",
+                        help="residual RL: learn a correction added to the action of this baseline "
+                             "(e.g. fl, pi-dvf; see agents/residual.py)")
+    parser.add_argument("--residual-scale", type=float, default=None, metavar="S",
+                        help="with --residual: the correction's authority in action units (default 0.5)")
 
 
 def run(args: argparse.Namespace) -> int:
     short_id = task_id(args.env)
-    out = args.out or f"runs/{short_id}_{args.algo}_s{args.seed}"
+    residual = _residual_arg(args)
+    tag = f"_residual-{residual['base']}" if residual else ""
+    out = args.out or f"runs/{short_id}_{args.algo}{tag}_s{args.seed}"
     command = "slidercrank train " + shlex.join(sys.argv[2:]) if len(sys.argv) > 2 else None
     run_dir = train(args.algo, args.env, out, seed=args.seed, timesteps=args.timesteps, n_envs=args.n_envs,
-                    config_file=args.config, torch_threads=args.torch_threads, quiet=args.quiet, command=command)
+                    config_file=args.config, torch_threads=args.torch_threads, quiet=args.quiet, command=command,
+                    residual=residual)
     meta = json.loads((run_dir / "meta.json").read_text())
     print(f"trained {args.algo} on {short_id} for {meta['total_timesteps']} steps in {meta['wall_time_s']} s -> {run_dir}")
     return 0
