@@ -7,8 +7,9 @@ critical-speed map, the feedback linearization with real actuator limits), ``REP
 and whether it holds) and ``config.json`` (the settings, command, code version and run
 time). ``--quick`` runs every study on a reduced grid in seconds.
 
-The studies live in :mod:`baselines.studies` (open loop, constant speed, closed loop);
-the closed loop uses this package's controllers on the Gymnasium environments.
+The studies live in this package (:mod:`.open_loop`, :mod:`.constant_speed`,
+:mod:`.closed_loop`); the closed loop runs the baselines on the Gymnasium environments
+through the evaluation protocol's rollout.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+
+import numpy as np
 
 from slidercrank_env.physics import SliderCrankParams
 
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cl_ok, cl_reason = (False, "skipped (--no-closed-loop)") if args.no_closed_loop else (True, "")
-    total = len(open_loop.CASES) + constant_speed.n_tasks(settings) + (len(closed_loop.RUNS) if cl_ok else 0) + 1
+    total = len(open_loop.CASES) + constant_speed.n_tasks(settings) + (closed_loop.n_tasks() if cl_ok else 0) + 1
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     with tqdm(total=total, desc="reproduce", unit="task", disable=args.no_progress, file=sys.stderr) as bar:
@@ -70,16 +73,15 @@ def run(args: argparse.Namespace) -> int:
         timings["figures"] = time.perf_counter() - t0
         bar.update(1)
     timings["total"] = time.perf_counter() - t_start
-    sections = _sections(ol, cs, cl)
+    paper, beyond = _sections(ol, cs, cl)
     seeds = cl.seeds if cl is not None else {}
     provenance = _provenance(args, settings, timings, seeds)
-    write_report(out / "REPORT.md", _header(settings, provenance), sections,
-                 _notes(settings, provenance, cl_reason, cl), sorted(figs))
+    count = write_report(out / "REPORT.md", _header(settings, provenance), paper, beyond,
+                         _notes(settings, provenance, cl_reason, cs, cl), sorted(figs))
+    provenance["claims"] = count._asdict()
     (out / "config.json").write_text(json.dumps(provenance, indent=2, default=str))
-    held = sum(c.holds for _, checks in sections for c in checks)
-    n = sum(len(checks) for _, checks in sections)
     print(f"{len(figs)} figures (PNG + SVG), REPORT.md and config.json in {out}/ "
-          f"({timings['total']:.1f} s); {held} of {n} claims hold")
+          f"({timings['total']:.1f} s); {count.headline}")
     if not cl_ok:
         print(f"closed loop not run: {cl_reason}")
     return 0
@@ -92,9 +94,11 @@ def _timed(timings: dict, name: str, fn, settings, bar):
     return result
 
 
-def _sections(ol, cs, cl) -> list[tuple[str, list]]:
+def _sections(ol, cs, cl) -> tuple[list[tuple[str, list]], list[tuple[str, list]]]:
+    """(the paper's sections, the sections beyond the paper), each a list of (title, checks);
+    a check that returns None (its input is not available) is left out."""
     def run_all(checks, result):
-        return [check(result) for check in checks]
+        return [c for c in (check(result) for check in checks) if c is not None]
 
     s3 = run_all(open_loop.SECTION_3, ol) + run_all(constant_speed.SECTION_3, cs)
     s4 = run_all(open_loop.SECTION_4, ol)
@@ -109,8 +113,7 @@ def _sections(ol, cs, cl) -> list[tuple[str, list]]:
         ("§3.4 Constant angular velocity of the crank (Figs. 5-7)", run_all(constant_speed.SECTION_34, cs)),
         ("§4 Open loop and controller design (Figs. 9-13)", s4),
         ("§5 Conclusion (and abstract)", s5),
-        ("Beyond the paper: model facts and real actuator limits", beyond),
-    ]
+    ], [("Beyond the paper: model facts and real actuator limits (not counted in the paper's claims)", beyond)]
 
 
 def _git() -> dict:
@@ -152,46 +155,74 @@ def _header(settings: Settings, prov: dict) -> list[str]:
         "# Reproduction of Akbari, Fallahi & Pirbodaghi (2016) with slidercrank-env" + mode,
         "",
         "Dynamic analysis and controller design for a slider-crank mechanism with piezoelectric actuators "
-        "(J. Comput. Des. Eng.), re-run on this project's model (MODEL.md: the paper's model with the "
-        "corrections of its §8). Every row below is a claim of the paper checked by a small function of the "
-        "simulation results (`baselines/studies/*.py`, `claim_*`); 'holds' says whether the model supports it.",
+        "(J. Comput. Des. Eng.), re-run on this project's model (docs/model.md: the paper's model with the "
+        "deviations of its §11). Every row below is a claim of the paper checked by a small function of the "
+        "simulation results (`reproduction/*.py`, `claim_*`); 'holds' says whether the model supports it. "
+        "The rows beyond the paper (`fact_*`: model facts and the real actuator limits) are counted apart.",
         "",
         f"Generated by `{prov['command']}` on {prov['date']}, code {prov['git']['commit'][:12]}"
         f"{' (uncommitted changes)' if prov['git'].get('dirty') else ''}, in {prov['timings_s']['total']:.0f} s.",
     ]
 
 
-CORRECTIONS = [
-    "- **ω₁ (Eq. 13).** The paper's ω₁ = EIπ⁴/(ρAL⁴) is ω₁²; the model uses ω₁ = (π/l)²√(EI/ρA) = 15.615 rad/s "
-    "(Table 1 in SI). With the formula as printed the resonance would sit at Ω ≈ 0.064, not at 1.",
-    "- **Second resonance near Ω ≈ 1/2.** At imposed speed the rod obeys a damped Hill equation "
-    "q̈ + 2ζω₁q̇ + (ω₁² − ω²p²)q = ω²F(θ) (MODEL.md §3). F(θ) has a 2ω harmonic and p² varies at 2ω, so besides "
-    "Ω = 1 the rod resonates at 2ω = ω₁ (fig06 panel (b), fig07). The paper shows and discusses only Ω = 1.",
-    "- **'Unstable focus' at Ω = 1 (Fig. 5).** From a straight rod the phase trajectory spirals out, but onto a "
-    "bounded periodic orbit; the Floquet exponent there is ≈ −ζω₁ (stable). The instabilities of the model are "
-    "the spin-softening divergence at Ω > 1/√(1 − √(1 − λ²)) (Ω ≈ 4.2 for Table 1) and, for r ≳ 0.13 m, the "
-    "principal parametric tongue at Ω ≈ 1 (fig07b_critical_speed): the paper's 'critical speed' trend is "
-    "confirmed by these.",
-    "- **Slider mass and EI at constant speed.** With the rod deflection normal to the rod (Eq. 2 corrected) "
-    "and x_B = r cos θ + l cos ψ (Eq. 9 corrected: l, not x), the slider position does not depend on q, so at "
-    "imposed speed m_s drops out of the rod's equation exactly, and EI and ρA enter only through ω₁. A slider-"
-    "mass dependence of the frequency response needs the axial load (MODEL.md §4, beyond the paper), shown "
-    "in fig07 panel (b): it softens the rod and adds a parametric resonance branch near Ω ≈ 2.",
-    "- **Horizontal plane (Eqs. 10-11).** The paper adds a crank weight m_c g (r/2) sin θ while stating a "
-    "horizontal plane; the model uses g = 0 (a consistent vertical-plane option exists, not used here).",
-    "- **Table 1 in SI.** H = 0.02 m makes the rod 2.96 kg with EI = 0.2 N m²: a heavy, very flexible rod. "
-    "The linear model's resonance amplitudes (tens of mm at r = 0.003 m, metres at r = 0.1 m) exceed the "
-    "small-deflection limit l/10 (dotted line in Fig. 7); the trends are the paper's claims, the large numbers "
-    "are outside the model's validity.",
-    "- **Actuators (Eqs. 14-16, 21).** The paper puts the control forces straight on q and unlimited; the "
-    "model delivers them through the piezo gain c_V(φ₁′(x₂) − φ₁′(x₁)) with a macro-fibre-composite patch "
-    "(MODEL.md §5). Figs. 10-13 use ideal (unlimited) actuators as the paper does; the real limits "
-    "(1 N m, 1000 V) are reported separately (fig10b, fig12 dashed).",
-    "- **Periodicity and predictability (§3.1-3.3, §5).** The model is damped (ζ = 0.02, bearing loss): under a "
-    "constant torque every case settles; twin runs 1e-9 rad apart do not separate. The 'non-periodic / "
-    "non-predictable' impressions of the paper's phase planes are transients (grey in Figs. 2-4), captures of the "
-    "crank below resonances (Sommerfeld effect, fig04b) or subharmonic (period-2) responses, not chaos.",
-]
+def corrections(cs) -> list[str]:
+    """The model-versus-paper notes; the numbers come from the constant-speed study ``cs``."""
+    cr = cs.critical
+    rs, _om, peaks = constant_speed.resonance_peaks(cs)
+    return [
+        "- **ω₁ (Eq. 13).** The paper's ω₁ = EIπ⁴/(ρAL⁴) is ω₁²; the model uses ω₁ = (π/l)²√(EI/ρA) = 15.615 rad/s "
+        "(Table 1 in SI). With the formula as printed the resonance would sit at Ω ≈ 0.064, not at 1.",
+        "- **Second resonance near Ω ≈ 1/2.** At imposed speed the rod obeys a damped Hill equation "
+        "q̈ + 2ζω₁q̇ + (ω₁² − ω²p²)q = ω²F(θ) (docs/model.md §6). F(θ) has a 2ω harmonic and p² varies at 2ω, so besides "
+        "Ω = 1 the rod resonates at 2ω = ω₁ (fig06 panel (b), fig07). The paper shows and discusses only Ω = 1.",
+        "- **'Unstable focus' at Ω = 1 (Fig. 5).** From a straight rod the phase trajectory spirals out, but onto a "
+        "bounded periodic orbit; the Floquet exponent there is ≈ −ζω₁ (stable). The instabilities of the model are "
+        f"the spin-softening divergence at Ω > 1/√(1 − √(1 − λ²)) ({_table_divergence(cr)}) and "
+        f"{_tongue_note(cr)} (fig07b_critical_speed): the "
+        "paper's 'critical speed' trend is confirmed by these.",
+        "- **Slider mass and EI at constant speed.** With the rod deflection normal to the rod (Eq. 2 corrected) "
+        "and x_B = r cos θ + l cos ψ (Eq. 9 corrected: l, not x), the slider position does not depend on q, so at "
+        "imposed speed m_s drops out of the rod's equation exactly, and EI and ρA enter only through ω₁. A slider-"
+        "mass dependence of the frequency response needs the axial load (docs/model.md §7, beyond the paper), shown "
+        "in fig07 panel (b): it softens the rod and adds a parametric resonance branch near Ω ≈ 2.",
+        "- **Horizontal plane (Eqs. 10-11).** The paper adds a crank weight m_c g (r/2) sin θ while stating a "
+        "horizontal plane; the model uses g = 0 (a consistent vertical-plane option exists, not used here).",
+        "- **Table 1 in SI.** H = 0.02 m makes the rod 2.96 kg with EI = 0.2 N m²: a heavy, very flexible rod. "
+        f"The linear model's resonance peaks ({1e3 * peaks[0]:.3g} mm at r = {rs[0]:g} m to {1e3 * peaks[-1]:.3g} mm "
+        f"at r = {rs[-1]:g} m) {_validity_note(rs, peaks, cs)} the small-deflection limit l/10 (dotted line in "
+        "Fig. 7); the trends are the paper's claims, the large numbers are outside the model's validity.",
+        "- **Actuators (Eqs. 14-16, 21).** The paper puts the control forces straight on q and unlimited; the "
+        "model delivers them through the piezo gain c_V(φ₁′(x₂) − φ₁′(x₁)) with a macro-fibre-composite patch "
+        "(docs/model.md §10). Figs. 10-13 use ideal (unlimited) actuators as the paper does; the real limits "
+        "(1 N m, 1000 V) are reported separately (fig10b, fig12 dashed).",
+        "- **Periodicity and predictability (§3.1-3.3, §5).** The model is damped (ζ = 0.02, bearing loss): under a "
+        "constant torque every case settles; twin runs 1e-9 rad apart do not separate. The 'non-periodic / "
+        "non-predictable' impressions of the paper's phase planes are transients (grey in Figs. 2-4), captures of the "
+        "crank below resonances (Sommerfeld effect, fig04b) or subharmonic (period-2) responses, not chaos.",
+    ]
+
+
+def _table_divergence(cr) -> str:
+    """The divergence speed of Table 1's crank: as found (where the scan has r = 0.1 m) and estimated."""
+    estimate = float(constant_speed.divergence_speed(constant_speed.TABLE_R / cr.l))
+    at = np.flatnonzero(np.isclose(cr.r, constant_speed.TABLE_R))
+    found = f"Ω = {cr.critical[at[0]]:.2f} found, " if at.size and np.isfinite(cr.critical[at[0]]) else "Ω = "
+    return f"{found}{estimate:.2f} estimated for Table 1"
+
+
+def _tongue_note(cr) -> str:
+    if not cr.tongue.any():
+        return f"no parametric instability at Ω ≈ 1 for the scanned r ≤ {cr.r.max():.3g} m"
+    return f"for r ≥ {cr.tongue_onset:.3g} m, the principal parametric tongue just below Ω = 1"
+
+
+def _validity_note(rs, peaks, cs) -> str:
+    rod = cs.curves[f"r={rs[0]:g}"].params.l
+    over = rs[peaks > rod / 10]
+    if not over.size:
+        return "stay below"
+    return "all exceed" if over[0] == rs[0] else f"exceed, from r = {over[0]:g} m,"
+
 
 PAPER_SLIPS = [
     "- §3.4 cites Figs. 2-4 for the frequency response; Figs. 2-4 are the constant-torque phase planes. The "
@@ -202,7 +233,7 @@ PAPER_SLIPS = [
     "ramp (sinusoidal only in cos θ, sin θ). The paper's Fig. 10 shows θ and θ̇ tending to that path.",
     "- No torque, horizon or initial condition is given for Figs. 2-5 and 9; nor the initial state of Figs. 10-13. "
     "The choices made here are listed below.",
-    "- Eq. 14's beam is called aluminium while Table 1 gives ρ = 7850 kg/m³ (steel); the model follows MODEL.md §5.",
+    "- Eq. 14's beam is called aluminium while Table 1 gives ρ = 7850 kg/m³ (steel); the model follows docs/model.md §10.",
 ]
 
 
@@ -218,7 +249,8 @@ def _settings_notes(s: Settings, cl_reason: str, cl) -> list[str]:
         "twin runs started 1e-9 rad away (predictability).",
         f"- **Figs. 5-7 (imposed speed).** Ω = {fr[0]:g}-{fr[1]:g} step {fr[2]:g}, all speeds of a curve in one "
         f"batch; transient {s.fr_transient_tc:g} rod time constants 1/(ζω₁) (= "
-        f"{transient_time(SliderCrankParams.paper(), s.fr_transient_tc):.0f} s for Table 1), then max|w(l/2)| over {s.fr_revolutions:g} revolutions of the slowest speed of the batch "
+        f"{transient_time(SliderCrankParams.paper(), s.fr_transient_tc):.0f} s for Table 1), then max|w(l/2)| "
+        f"over {s.fr_revolutions:g} revolutions of the slowest speed of the batch "
         "(checked against the preceding window: 'unsettled' if they differ by > 1 %). Crank lengths "
         f"{list(s.fr_crank_lengths)} m; slider masses {list(s.fr_slider_masses)} kg and EI {list(s.fr_flexural)} "
         f"N m² at r = {s.fr_crank_lengths[0]:g} m. Fig. 5: {s.phase_horizon:g} s at Ω = 1 from a straight rod.",
@@ -234,8 +266,19 @@ def _settings_notes(s: Settings, cl_reason: str, cl) -> list[str]:
             f"- **Figs. 10-13 (closed loop).** `gym.make` on SliderCrank-v0 / SliderCrankConstantSpeed-v0 with "
             f"omega_ref = {s.cl_omega_ref}, ideal_actuators = True (paper) or False (real limits), defaults "
             f"otherwise (start at speed, random crank angle and initial q₁, 10 ms control period), "
-            f"{s.cl_horizon:g} s. Controllers from `baselines` with the paper's gains ({_gains(cl)}), switched on at {s.cl_switch_on:g} s (open loop before). Initial state: the first seed "
-            f"whose open-loop episode stays inside the env's failure bound |w(l/2)| ≤ l/10 - {starts}.")
+            f"{s.cl_horizon:g} s, run by the evaluation protocol's rollout (`slidercrank_env.evaluation`). "
+            f"Controllers from `baselines` with the paper's gains ({_gains(cl)}), switched on at "
+            f"{s.cl_switch_on:g} s (open loop before). Initial state: the first seed whose open-loop episode "
+            f"stays inside the env's failure bound |w(l/2)| ≤ l/10 - {starts}.")
+        lines.append(
+            f"- **Real limits at steady state (fig12b).** Feedback linearization, sliding mode (equivalent "
+            f"control) and the open loop on SliderCrankConstantSpeed-v0 with the real limits, same seed, for "
+            f"{closed_loop.steady_horizon(s):.1f} s: {s.cl_steady_decays:g} rod decay times 1/(ζω₁), then "
+            f"2 × {s.cl_steady_periods} crank periods; the steady RMS is taken over the last "
+            f"{s.cl_steady_periods} whole crank periods (checked against the {s.cl_steady_periods} before). "
+            + ("The floor is `baselines.optimum.periodic_optimum` at the same speed and limits."
+               if cl.optimum is not None else
+               "The periodic optimum (`baselines.optimum`) was not available: no comparison with it."))
     else:
         lines.append(f"- **Figs. 10-13 (closed loop): not run** - {cl_reason}. The code "
                      "(`reproduction/closed_loop.py`) follows the env contract and runs once they import.")
@@ -251,10 +294,10 @@ def _open(env_id: str) -> str:
     return next(n for n, (e, b, *_r) in closed_loop.RUNS.items() if e == env_id and b == "open-loop")
 
 
-def _notes(s: Settings, prov: dict, cl_reason: str, cl) -> list[tuple[str, list[str]]]:
+def _notes(s: Settings, prov: dict, cl_reason: str, cs, cl) -> list[tuple[str, list[str]]]:
     timing = [f"- {k}: {v:.1f} s" for k, v in prov["timings_s"].items()]
     return [
-        ("Where the corrected model disagrees with the paper, and why", CORRECTIONS),
+        ("Where the corrected model disagrees with the paper, and why", corrections(cs)),
         ("Slips in the paper met while reproducing it", PAPER_SLIPS),
         ("What was simulated (choices where the paper is silent)", _settings_notes(s, cl_reason, cl)),
         ("Provenance", [f"- command: `{prov['command']}`", f"- code: {prov['git']['commit']}"

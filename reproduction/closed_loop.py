@@ -3,14 +3,19 @@
 * Feedback linearization (:class:`baselines.FeedbackLinearization`) on
   ``SliderCrank-v0`` (motor torque + piezo voltage), holding Omega = 0.4 and switched on
   after 1 s as in the paper; with ideal (unlimited) actuators as in the paper, and with
-  the real limits of MODEL.md §5.
+  the real limits of docs/model.md §10.
 * Sliding mode (:class:`baselines.SlidingMode`) on ``SliderCrankConstantSpeed-v0`` at
   omega = 0.4 omega_1: sign switching (chattering), the equivalent-control fix and the
   boundary layer, ideal actuators; the equivalent control again with the real limits.
 * The open loop (:class:`baselines.OpenLoop`) on both tasks, as the reference.
+* Beyond the paper: feedback linearization and sliding mode (equivalent control) with the
+  real limits on ``SliderCrankConstantSpeed-v0``, run long enough to reach the periodic
+  steady state, against the open loop and the periodic optimum under |V| <= 1000 V
+  (``baselines.optimum.periodic_optimum``).
 
-Every run is one seeded episode through the public env/controller contracts only
-(``gym.make``, ``reset(seed)``, ``step``, ``predict``); the SI state comes from ``info``.
+Every run is one seeded episode of the evaluation protocol's
+:func:`slidercrank_env.evaluation.rollout` (its Trajectory: SI arrays from ``info``),
+with the reset state in front.
 """
 
 from __future__ import annotations
@@ -19,10 +24,14 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
+
+from slidercrank_env.physics import SliderCrankParams
 
 from .report import ClaimCheck, save_figure
 from .settings import Settings
+from .simulate import transient_time
 
 V0 = "slidercrank_env:SliderCrank-v0"
 CONSTANT_SPEED = "slidercrank_env:SliderCrankConstantSpeed-v0"
@@ -42,6 +51,13 @@ RUNS = {
     "smc_eq_limits": (CONSTANT_SPEED, "smc-eq", False, {}),
     "open_cs": (CONSTANT_SPEED, "open-loop", True, {}),
 }
+# the real-limit laws at constant speed, run to the periodic steady state (Settings.cl_steady_*)
+STEADY_RUNS = {
+    "fl_steady": (CONSTANT_SPEED, "fl", False, {}),
+    "smc_eq_steady": (CONSTANT_SPEED, "smc-eq", False, {}),
+    "open_steady": (CONSTANT_SPEED, "open-loop", False, {}),
+}
+NEAR_OPTIMUM = 0.10  # "close to the best": steady RMS within this fraction above the periodic optimum
 
 
 @dataclass
@@ -76,97 +92,176 @@ class Trace:
         return self.t >= self.t[-1] - FINAL + 1e-9
 
 
+@dataclass(frozen=True)
+class SteadyState:
+    """RMS and peak |w(l/2)| [m] over the last whole crank periods of a long episode."""
+
+    rms: float
+    rms_before: float        # over as many periods just before (settling check)
+    peak: float
+    rms_first: float         # over the first Settings.cl_horizon s (the episodes of Figs. 10-13)
+    periods: int
+    horizon: float           # episode length [s]
+    saturation: float        # fraction of steps clipped over the window
+
+    @property
+    def change(self) -> float:
+        """Relative window-to-window change of the RMS (small: a periodic steady state)."""
+        return abs(self.rms - self.rms_before) / self.rms
+
+
 @dataclass
 class ClosedLoopResult:
     settings: Settings
     traces: dict[str, Trace]
     seeds: dict[str, int] = field(default_factory=dict)   # env id -> seed used
+    steady: dict[str, SteadyState] = field(default_factory=dict)   # STEADY_RUNS name -> measures
+    optimum: dict | None = None   # periodic_optimum at cl_omega_ref, real limits (None: not available)
 
 
 def env_kwargs(settings: Settings, ideal: bool) -> dict:
     return {"omega_ref": settings.cl_omega_ref, "ideal_actuators": bool(ideal)}
 
 
-def rollout(name: str, settings: Settings, seed: int = 0) -> Trace:
-    """One episode of run ``name`` (a key of RUNS) for ``settings.cl_horizon`` s, reset
-    with ``seed`` (it draws the initial crank angle and the initial deflection).
+def crank_period(settings: Settings, omega_1: float) -> float:
+    return 2 * math.pi / (settings.cl_omega_ref * omega_1)
+
+
+def steady_horizon(settings: Settings) -> float:
+    """Episode length of STEADY_RUNS [s]: cl_steady_decays rod decay times, then two
+    windows of cl_steady_periods crank periods (measured, and the one before)."""
+    p = SliderCrankParams.paper()
+    return (transient_time(p, settings.cl_steady_decays)
+            + 2 * settings.cl_steady_periods * crank_period(settings, p.omega_1))
+
+
+def steady_state(tr: Trace, settings: Settings) -> SteadyState:
+    """RMS over the final cl_steady_periods whole crank periods of ``tr``."""
+    n = int(round(settings.cl_steady_periods * crank_period(settings, tr.omega_1) / tr.dt))
+    if tr.terminated or tr.t.size <= 2 * n:
+        raise ValueError(f"tr: {tr.name} ended at t = {tr.t[-1]:g} s, before two windows of "
+                         f"{settings.cl_steady_periods} crank periods")
+    w = tr.w_mid
+    first = (tr.t > 0) & (tr.t <= settings.cl_horizon + 1e-9)
+    return SteadyState(rms=_rms(w[-n:]), rms_before=_rms(w[-2 * n:-n]), peak=float(np.max(np.abs(w[-n:]))),
+                       rms_first=_rms(w[first]), periods=settings.cl_steady_periods, horizon=float(tr.t[-1]),
+                       saturation=float(np.mean(tr.saturated[-n:])))
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def periodic_floor(settings: Settings) -> dict | None:
+    """The best steady RMS any controller reaches under the real limits at cl_omega_ref
+    (``baselines.optimum.periodic_optimum``); None where that module is not installed."""
+    try:
+        from baselines.optimum import periodic_optimum
+    except ImportError:
+        return None
+    return dict(periodic_optimum(settings.cl_omega_ref, env_kwargs(settings, False)))
+
+
+def rollout(name: str, settings: Settings, seed: int = 0, horizon: float | None = None) -> Trace:
+    """One episode of run ``name`` (a key of RUNS or STEADY_RUNS) for ``horizon`` s
+    (default ``settings.cl_horizon``), reset with ``seed`` (it draws the initial crank
+    angle and the initial deflection), through the evaluation protocol's
+    :func:`slidercrank_env.evaluation.rollout`.
 
     The controllers start after ``settings.cl_switch_on`` s, the rod vibrating by then:
     feedback linearization through its own ``switch_on`` option (open-loop holding torque
     before, its desired path anchored at the episode start); the sliding-mode laws are
     first called at the switch-on time (zero voltage before, a fresh controller memory
     then), so their reaching phase starts from the open-loop vibration."""
-    import gymnasium as gym
-
     import baselines
+    from slidercrank_env.evaluation import rollout as protocol_rollout
 
-    env_id, baseline, ideal, options = RUNS[name]
+    env_id, baseline, ideal, options = {**RUNS, **STEADY_RUNS}[name]
     kw = env_kwargs(settings, ideal)
     switch_on = settings.cl_switch_on if baseline != "open-loop" else 0.0
     if baseline == "fl":
         options = {"switch_on": switch_on, **options}
     ctrl = baselines.make(baseline, env_id, kw, **options)
     options = {**options, **{k: float(getattr(ctrl, k)) for k in GAINS if hasattr(ctrl, k)}}
-    env = gym.make(env_id, **kw)
-    steps = int(round(settings.cl_horizon / float(env.unwrapped.dt)))
-    env.close()
-    env = gym.make(env_id, max_episode_steps=steps, **kw)
+    probe = gym.make(env_id, **kw)
+    dt = float(probe.unwrapped.dt)
+    probe.close()
+    steps = int(round((settings.cl_horizon if horizon is None else horizon) / dt))
+    env = _KeepResetInfo(gym.make(env_id, max_episode_steps=steps, **kw))
+    policy = _SwitchedOn(ctrl, 0.0 if baseline == "fl" else switch_on, dt)
     try:
-        late = 0.0 if baseline == "fl" else switch_on
-        return _episode(name, env, ctrl, kw, steps, late, switch_on, options, seed)
+        traj = protocol_rollout(policy, env, int(seed))
+        return _trace(name, env, kw, traj, policy, ctrl, switch_on, options)
     finally:
         env.close()
 
 
-def _episode(name, env, ctrl, kw, steps, late, switch_on, options, seed) -> Trace:
-    """Run the episode; the controller is first called at time ``late`` (zero action before)."""
-    u = env.unwrapped
-    obs, info = env.reset(seed=int(seed))
-    rec = {k: [] for k in ("t", "theta", "theta_dot", "q", "q_dot", "w_mid", "torque", "voltage", "saturated",
-                           "demand", "surface", "reached")}
-    nan2 = np.full(2, np.nan)
-    _record(rec, info, np.nan, np.nan, False, nan2, np.nan, False)
-    zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
-    state, start, terminated = None, True, False
+class _KeepResetInfo(gym.Wrapper):
+    """The env, keeping the info of its last reset (the protocol's Trajectory starts after
+    the first step; the traces start at the reset state, where the desired path is anchored)."""
+
+    reset_info: dict = {}
+
+    def reset(self, **kwargs):
+        obs, self.reset_info = self.env.reset(**kwargs)
+        return obs, self.reset_info
+
+
+class _SwitchedOn:
+    """A policy that plays zero until ``late`` s, then ``ctrl`` from a fresh memory; it
+    records, per step, the controller's unclipped demand, its own clipping and, for
+    sliding mode, the reached-the-surface flag (nan / False while off)."""
+
+    def __init__(self, ctrl, late: float, dt: float):
+        self.ctrl, self.late, self.dt = ctrl, late, dt
+        self._reset()
+
+    def _reset(self):
+        self.steps, self.started = 0, False
+        self.demand, self.clipped, self.reached = [], [], []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if episode_start is not None and np.any(episode_start):
+            self._reset()
+        t = self.steps * self.dt
+        self.steps += 1
+        if t < self.late - 1e-9:
+            self.demand.append(np.full(2, np.nan))
+            self.clipped.append(False)
+            self.reached.append(False)
+            return np.zeros_like(self.ctrl.env_info.action_low, dtype=np.float32), state
+        first = not self.started
+        self.started = True
+        action, state = self.ctrl.predict(observation, None if first else state,
+                                          episode_start=np.array([first]), deterministic=deterministic)
+        self.demand.append(np.asarray(self.ctrl.last_demand, dtype=np.float64).reshape(-1)[:2])
+        self.clipped.append(bool(np.any(self.ctrl.last_saturated)))
+        self.reached.append("reached" in self.ctrl.state_names and bool(self.ctrl.slot(state, "reached")))
+        return action, state
+
+
+def _prepend(head, values) -> np.ndarray:
+    """``values`` (one row per step) with ``head`` (the reset sample) in front."""
+    return np.concatenate([np.asarray(head, dtype=np.float64)[None, ...], np.asarray(values, dtype=np.float64)])
+
+
+def _trace(name, env, kw, traj, policy: _SwitchedOn, ctrl, switch_on, options) -> Trace:
+    """The Trace: the reset state, then the protocol trajectory (one row per step)."""
+    first, u = env.reset_info, env.unwrapped
+    q = _prepend(np.reshape(first["q"], -1), traj.q)
+    q_dot = _prepend(np.reshape(first["q_dot"], -1), traj.q_dot)
     lam = getattr(ctrl, "lam", None)
-    for _ in range(steps):
-        if info["t"] < late - 1e-9:
-            action, demand, clipped, reached = zero, nan2, False, False
-        else:
-            action, state = ctrl.predict(obs, state, episode_start=np.array([start]), deterministic=True)
-            start = False
-            demand = np.asarray(ctrl.last_demand, dtype=np.float64).reshape(-1)[:2]
-            clipped = bool(np.any(ctrl.last_saturated))
-            reached = bool(ctrl.slot(state, "reached")) if "reached" in ctrl.state_names else False
-        obs, _r, terminated, truncated, info = env.step(action)
-        s = info["q_dot"][0] + lam * info["q"][0] if lam is not None else np.nan
-        _record(rec, info, info["torque"], info["voltage"], bool(info["saturated"]) or clipped, demand, s, reached)
-        if terminated or truncated:
-            break
-    arr = {k: np.asarray(v, dtype=np.float64) for k, v in rec.items()}
+    surface = q_dot[:, 0] + lam * q[:, 0] if lam is not None else np.full(q.shape[0], np.nan)
     return Trace(name=name, env_id=env.spec.id if env.spec else "", env_kwargs=dict(kw), dt=float(u.dt),
                  omega_ref=float(np.asarray(u.omega_ref).reshape(-1)[0]), omega_1=float(u.params.omega_1),
-                 t=arr["t"], theta=arr["theta"], theta_dot=arr["theta_dot"], q=arr["q"], q_dot=arr["q_dot"],
-                 w_mid=arr["w_mid"], torque=arr["torque"], voltage=arr["voltage"],
-                 saturated=arr["saturated"].astype(bool), demand=arr["demand"], surface=arr["surface"],
-                 reached=arr["reached"].astype(bool), terminated=bool(terminated), seed=int(seed),
-                 switch_on=switch_on,
-                 options=dict(options))
-
-
-def _record(rec, info, torque, voltage, saturated, demand, s, reached):
-    rec["t"].append(float(info["t"]))
-    rec["theta"].append(float(info["theta"]))
-    rec["theta_dot"].append(float(info["theta_dot"]))
-    rec["q"].append(np.asarray(info["q"], dtype=np.float64).reshape(-1))
-    rec["q_dot"].append(np.asarray(info["q_dot"], dtype=np.float64).reshape(-1))
-    rec["w_mid"].append(float(info["w_mid"]))
-    rec["torque"].append(float(torque))
-    rec["voltage"].append(float(voltage))
-    rec["saturated"].append(bool(saturated))
-    rec["demand"].append(demand)
-    rec["surface"].append(float(s))
-    rec["reached"].append(bool(reached))
+                 t=_prepend(first["t"], traj.t), theta=_prepend(first["theta"], traj.theta),
+                 theta_dot=_prepend(first["theta_dot"], traj.theta_dot), q=q, q_dot=q_dot,
+                 w_mid=_prepend(first["w_mid"], traj.w_mid), torque=_prepend(np.nan, traj.torque),
+                 voltage=_prepend(np.nan, traj.voltage),
+                 saturated=np.r_[False, traj.saturated | np.asarray(policy.clipped, dtype=bool)],
+                 demand=_prepend(np.full(2, np.nan), policy.demand), surface=surface,
+                 reached=np.r_[False, np.asarray(policy.reached, dtype=bool)], terminated=traj.terminated,
+                 seed=traj.seed, switch_on=switch_on, options=dict(options))
 
 
 def compute(settings: Settings, progress=None) -> ClosedLoopResult:
@@ -189,7 +284,21 @@ def compute(settings: Settings, progress=None) -> ClosedLoopResult:
             traces[name] = rollout(name, settings, seeds[env_id])
             if progress is not None:
                 progress.update(1)
-    return ClosedLoopResult(settings, {name: traces[name] for name in RUNS}, seeds)
+    steady = {}
+    for name, (env_id, *_rest) in STEADY_RUNS.items():
+        traces[name] = rollout(name, settings, seeds[env_id], steady_horizon(settings))
+        steady[name] = steady_state(traces[name], settings)
+        if progress is not None:
+            progress.update(1)
+    optimum = periodic_floor(settings)
+    if progress is not None:
+        progress.update(1)
+    return ClosedLoopResult(settings, traces, seeds, steady, optimum)
+
+
+def n_tasks() -> int:
+    """Progress ticks of :func:`compute`."""
+    return len(RUNS) + len(STEADY_RUNS) + 1
 
 
 # ----- measures -------------------------------------------------------------------
@@ -395,13 +504,52 @@ def _fig13(res: ClosedLoopResult, out: Path) -> str:
     return save_figure(fig, out, "fig13_sliding_mode_phase")
 
 
+def _optimum_detail(optimum: dict) -> str:
+    """What the optimum's own dict says about it (where it says it)."""
+    parts = []
+    if "saturation" in optimum:
+        parts.append(f"at the bound {float(optimum['saturation']):.0%} of the time")
+    if "open_loop_rms_w_mm" in optimum:
+        parts.append(f"its open-loop orbit {float(optimum['open_loop_rms_w_mm']):.3g} mm")
+    return f" ({'; '.join(parts)})" if parts else ""
+
+
+def _fig12b(res: ClosedLoopResult, out: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.5))
+    names = (("open_steady", "open loop", dict(color="0.6")),
+             *((n, f"{label}, 1000 V", {}) for n, label in STEADY_LABELS.items()))
+    for name, label, kw in names:
+        tr, st = res.traces[name], res.steady[name]
+        a.plot(tr.t, 1e3 * tr.w_mid, lw=0.4, label=label, **kw)
+        last = tr.t >= tr.t[-1] - st.periods * crank_period(res.settings, tr.omega_1)
+        line, = b.plot(tr.t[last], 1e3 * tr.w_mid[last], lw=0.8, label=f"{label}: RMS {_mm(st.rms)}", **kw)
+        b.axhline(1e3 * st.rms, color=line.get_color(), ls=":", lw=0.8)
+    if res.optimum is not None:
+        b.axhline(float(res.optimum["rms_w_mm"]), color="k", ls="--", lw=1,
+                  label=f"periodic optimum |V| ≤ 1000 V: RMS {float(res.optimum['rms_w_mm']):.3g} mm")
+    a.axvline(res.settings.cl_horizon, color="k", ls=":", lw=0.8)
+    a.set_title(f"(a) whole episode (dotted: the {res.settings.cl_horizon:g} s of Figs. 10-13)", fontsize=10)
+    b.set_title("(b) the last crank periods: periodic steady state (dotted: RMS)", fontsize=10)
+    for x in (a, b):
+        x.set_xlabel("time t [s]")
+        x.set_ylabel("mid-span deflection w(l/2) [mm]")
+        x.grid(alpha=0.3)
+        x.legend(fontsize=7)
+    fig.suptitle(f"Real limits at steady state: SliderCrankConstantSpeed-v0, ω = {res.settings.cl_omega_ref} ω₁",
+                 fontsize=11)
+    fig.tight_layout()
+    return save_figure(fig, out, "fig12b_real_limits_steady_state")
+
+
 def figures(res: ClosedLoopResult, out: Path) -> list[str]:
     return [
         _fl_figure(res, out, "fl_ideal", "fig10_feedback_linearization",
                    "Fig. 10: feedback linearization, ideal actuators (as in the paper)"),
         _fl_figure(res, out, "fl_limits", "fig10b_feedback_linearization_limits",
                    "Fig. 10 with the real limits (1 N m, 1000 V)"),
-        _fig11(res, out), _fig12(res, out), _fig13(res, out),
+        _fig11(res, out), _fig12(res, out), _fig12b(res, out), _fig13(res, out),
     ]
 
 
@@ -525,21 +673,59 @@ def _limits_text(tr: Trace, ref: Trace, after: float) -> str:
             f"{np.nanmax(np.abs(tr.demand[:, 1])):.3g} V); {end}")
 
 
+STEADY_LABELS = {"fl_steady": "feedback linearization", "smc_eq_steady": "sliding mode (equivalent control)"}
+
+
+def _steady_ratio(res: ClosedLoopResult, name: str) -> float:
+    return res.steady[name].rms / res.steady["open_steady"].rms
+
+
+def _steady_protocol(res: ClosedLoopResult) -> str:
+    s, st = res.settings, res.steady["open_steady"]
+    change = max(v.change for v in res.steady.values())
+    return (f"RMS w(l/2) over the last {st.periods} crank periods of {st.horizon:.0f} s episodes "
+            f"({s.cl_steady_decays:g} rod decay times 1/(ζω₁), ζ = 0.02), which differs by at most {change:.0e} "
+            f"(relative) from the {st.periods} periods before")
+
+
 def fact_real_limits(res: ClosedLoopResult) -> ClaimCheck:
-    fl, smc = res.traces["fl_limits"], res.traces["smc_eq_limits"]
-    ok = [not t.terminated and vibration_ratio(t, res.traces[r]) < 0.5
-          for t, r in ((fl, "open_v0"), (smc, "open_cs"))]
+    fl, ref = res.traces["fl_limits"], res.traces["open_v0"]
+    rows = ", ".join(f"{label} {_mm(res.steady[n].rms)} ({_steady_ratio(res, n):.2f} × the open loop, saturated "
+                     f"at {res.steady[n].saturation:.0%} of the steps, peak demand "
+                     f"{np.nanmax(np.abs(res.traces[n].demand[:, 1])):.3g} V; over the first "
+                     f"{res.settings.cl_horizon:g} s, still a transient: {_mm(res.steady[n].rms_first)})"
+                     for n, label in STEADY_LABELS.items())
+    ok = not fl.terminated and all(_steady_ratio(res, n) < 0.5 for n in STEADY_LABELS)
     return ClaimCheck(
-        "MODEL.md §6 (not in the paper): with the real actuator limits (1 N m, 1000 V) the paper's laws still "
-        "suppress the vibration (residual < 1/2 of the open loop).",
-        f"Feedback linearization: {_limits_text(fl, res.traces['open_v0'], fl.switch_on)}. Sliding mode "
-        f"(equivalent control): {_limits_text(smc, res.traces['open_cs'], smc.switch_on)}. Both laws spend their "
-        "authority cancelling the inertial forcing, which needs several kV at Ω = 0.4; clipped to 1000 V the "
-        "voltage turns bang-bang and no longer shapes the rod's response.",
-        bool(all(ok)), "fig10b_feedback_linearization_limits.png")
+        "Not in the paper: with the real actuator limits (1 N m, 1000 V) the paper's laws still suppress the "
+        "vibration (steady residual RMS < 1/2 of the open loop's).",
+        f"SliderCrank-v0, feedback linearization: {_limits_text(fl, ref, fl.switch_on)}. "
+        f"SliderCrankConstantSpeed-v0 at Ω = {res.settings.cl_omega_ref}, periodic steady state "
+        f"({_steady_protocol(res)}): open loop {_mm(res.steady['open_steady'].rms)}, {rows}. Both laws spend their "
+        "authority cancelling the inertial forcing, which needs kilovolts at this speed; clipped to 1000 V "
+        "the voltage saturates most of the time and removes only a fraction of the vibration.",
+        bool(ok), "fig12b_real_limits_steady_state.png")
+
+
+def fact_near_optimum(res: ClosedLoopResult) -> ClaimCheck | None:
+    """None where the periodic optimum is not available (the row is then not reported)."""
+    if res.optimum is None:
+        return None
+    best = 1e-3 * float(res.optimum["rms_w_mm"])
+    gaps = {n: res.steady[n].rms / best - 1.0 for n in STEADY_LABELS}
+    listing = ", ".join(f"{label} {_mm(res.steady[n].rms)} (+{gaps[n]:.0%})" for n, label in STEADY_LABELS.items())
+    return ClaimCheck(
+        f"Not in the paper: clipped to ±1000 V the paper's laws come close to the best any controller can do "
+        f"(steady RMS within {NEAR_OPTIMUM:.0%} of the periodic optimum under |V| ≤ 1000 V).",
+        f"At Ω = {res.settings.cl_omega_ref} the lowest steady RMS w(l/2) any voltage history |V| ≤ 1000 V can "
+        f"reach (`baselines.optimum.periodic_optimum`) is {_mm(best)}{_optimum_detail(res.optimum)}, against "
+        f"the open loop's {_mm(res.steady['open_steady'].rms)}; at the periodic steady state: {listing} above "
+        "it. The optimum plans the voltage over the whole period with the model known (an oracle, not a "
+        "feedback law): the floor, not a controller to deploy.",
+        bool(all(g <= NEAR_OPTIMUM for g in gaps.values())), "fig12b_real_limits_steady_state.png")
 
 
 SECTION_4 = (claim_fl_critical_damping, claim_fl_suppresses, claim_fl_tracks, claim_smc_chatters,
              claim_smc_equivalent, claim_smc_reaches, claim_smc_suppresses)
 SECTION_5 = (claim_both_suppress,)
-BEYOND = (fact_real_limits,)
+BEYOND = (fact_real_limits, fact_near_optimum)

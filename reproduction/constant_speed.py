@@ -1,6 +1,6 @@
 """Paper §3.4, Figs. 5-7: the rod at imposed (constant) crank speed.
 
-With theta(t) = omega t imposed, only the rod equations remain (MODEL.md §3):
+With theta(t) = omega t imposed, only the rod equations remain (docs/model.md §6):
 q'' + 2 zeta omega_1 q' + (omega_1^2 - omega^2 p^2) q = omega^2 F(theta): a damped Hill
 equation forced at omega and its harmonics. Studies:
 
@@ -34,6 +34,10 @@ MODES_CHECK = 3         # modes of the single-mode-accuracy check
 HOLD_SPEED = 0.4        # Omega of the paper's closed-loop studies
 SAME_RESPONSE = 1e-2    # relative difference below which two frequency responses are the same
                         # (the sampled maximum alone varies by ~1e-3 between step sizes)
+TONGUE_BELOW = 0.8      # a critical speed below this fraction of the divergence estimate: the tongue at
+                        # Omega ~ 1 opens first
+MATCHES = 0.1           # critical speed "matches" the divergence estimate: ratio within 1 +- MATCHES
+PROPORTIONAL = 0.1      # peaks "proportional to r": peak/r within this fraction of the shortest crank's
 
 
 @dataclass
@@ -76,6 +80,7 @@ class Critical:
     Omega: np.ndarray        # speeds
     mu: np.ndarray           # growth rates (R, W) [1/s]
     omega_1: float
+    l: float                 # rod length [m]
 
     @property
     def critical(self) -> np.ndarray:
@@ -86,6 +91,22 @@ class Critical:
             if bad.size:
                 out[i] = self.Omega[bad[0]]
         return out
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """Spin-softening divergence speed per crank length (:func:`divergence_speed`)."""
+        return divergence_speed(self.r / self.l)
+
+    @property
+    def tongue(self) -> np.ndarray:
+        """Crank lengths whose critical speed is set by the parametric tongue near Omega = 1
+        (found below TONGUE_BELOW times the divergence estimate)."""
+        return np.isfinite(self.critical) & (self.critical < TONGUE_BELOW * self.estimate)
+
+    @property
+    def tongue_onset(self) -> float:
+        """Shortest crank length [m] with the tongue first (nan: none in the scan)."""
+        return float(self.r[self.tongue].min()) if self.tongue.any() else math.nan
 
 
 @dataclass
@@ -159,7 +180,8 @@ def compute_critical(settings: Settings, progress=None) -> Critical:
         mu[i] = growth_rates(SliderCrankParams.paper(r=float(ri)), Om, settings.cs_horizon)
         if progress is not None:
             progress.update(1)
-    return Critical(r, Om, mu, SliderCrankParams.paper().omega_1)
+    p = SliderCrankParams.paper()
+    return Critical(r, Om, mu, p.omega_1, p.l)
 
 
 def n_tasks(settings: Settings) -> int:
@@ -325,7 +347,7 @@ def claim_resonance_at_one(res: ConstantSpeedResult) -> ClaimCheck:
     return ClaimCheck(
         "§3.4 (Fig. 6): at Ω = 1 the mechanism undergoes a resonance (r = 0.003 m, m_s = 0.5 kg).",
         f"The largest steady amplitude over Ω = {c.Omega[0]:g}-{c.Omega[-1]:g} is {amp * 1e3:.3g} mm at "
-        f"Ω = {Om:.3f} (ζ = {c.params.zeta}); with the corrected ω₁ of MODEL.md §8.",
+        f"Ω = {Om:.3f} (ζ = {c.params.zeta}); with the corrected ω₁ of docs/model.md §11.",
         holds, "fig06_frequency_response.png")
 
 
@@ -362,38 +384,102 @@ def claim_unstable_focus(res: ConstantSpeedResult) -> ClaimCheck:
         "of the mechanism'.",
         f"From a straight rod the trajectory spirals outwards, but onto a bounded periodic orbit: a forced "
         f"resonance, not an instability. Largest Floquet exponent at Ω = 1 - {listing} (≈ −ζω₁ = "
-        f"{-runs[0].params.zeta * runs[0].params.omega_1:.3f} 1/s: as damped as off resonance). Ω ≈ 1 becomes "
-        "a (parametric) instability only for r ≳ l/2 (critical-speed map).",
+        f"{-runs[0].params.zeta * runs[0].params.omega_1:.3f} 1/s: as damped as off resonance). "
+        f"{tongue_text(res.critical)}",
         holds, "fig05_phase_plane_resonance.png")
 
 
+def tongue_text(cr: Critical) -> str:
+    """Where, in the critical-speed scan, Omega ~ 1 turns into a (parametric) instability."""
+    if not cr.tongue.any():
+        return (f"Ω ≈ 1 does not become unstable for any scanned crank length (r ≤ {cr.r.max():.3g} m; "
+                "critical-speed map).")
+    onset = cr.tongue_onset
+    crit = cr.critical[cr.tongue]
+    return (f"Ω ≈ 1 becomes a (parametric) instability only for r ≥ {onset:.3g} m (r/l ≥ {onset / cr.l:.2f}; "
+            "the shortest scanned crank with it), "
+            f"where the critical speed falls to Ω = {crit.min():.2f}-{crit.max():.2f} (critical-speed map).")
+
+
+def resonance_peaks(res: ConstantSpeedResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(crank lengths r [m] ascending, Omega of the peak near 1, peak amplitude [m])."""
+    rs = np.array(sorted(res.settings.fr_crank_lengths))
+    peaks = np.array([res.curves[f"r={r:g}"].peak((0.8, 1.2)) for r in rs])
+    return rs, peaks[:, 0], peaks[:, 1]
+
+
+def proportional_up_to(rs: np.ndarray, peaks: np.ndarray) -> float:
+    """Longest crank length up to which peak/r stays within PROPORTIONAL of the shortest's."""
+    ok = np.abs((peaks / rs) / (peaks[0] / rs[0]) - 1.0) <= PROPORTIONAL
+    return float(rs[(int(np.argmin(ok)) if not ok.all() else rs.size) - 1])
+
+
+def _small_deflection_text(rs: np.ndarray, peaks: np.ndarray, l: float) -> str:
+    over = rs[peaks > l / 10]
+    if not over.size:
+        return f"Every peak stays below l/10 = {1e3 * l / 10:.3g} mm."
+    where = f"already at r = {over[0]:g} m" if over[0] == rs[0] else f"from r = {over[0]:g} m"
+    return (f"The peaks exceed l/10 = {1e3 * l / 10:.3g} mm {where}: at resonance the linear model's "
+            "amplitude lies beyond small deflections.")
+
+
 def claim_peak_grows_with_r(res: ConstantSpeedResult) -> ClaimCheck:
-    rs = sorted(res.settings.fr_crank_lengths)
-    peaks = np.array([res.curves[f"r={r:g}"].peak((0.8, 1.2))[1] for r in rs])
+    rs, Om, peaks = resonance_peaks(res)
     holds = bool(np.all(np.diff(peaks) > 0))
-    per_r = peaks / np.array(rs)
+    per_r = peaks / rs
+    upto = proportional_up_to(rs, peaks)
+    text = ("Peak near Ω = 1: " + ", ".join(f"{1e3 * a:.3g} mm" for a in peaks) + " for r = "
+            + ", ".join(f"{r:g}" for r in rs) + " m; peak/r = " + ", ".join(f"{x:.3g}" for x in per_r) + ". ")
+    if upto > rs[0]:
+        text += (f"Proportional to r up to r = {upto:g} m (peak/r within {PROPORTIONAL:.0%}), as the forcing "
+                 "ω²F(θ) is to first order in λ = r/l. ")
+    else:
+        text += "Not proportional to r even between the two shortest cranks. "
+    faster = (rs > upto) & (np.abs(per_r / per_r[0] - 1.0) > PROPORTIONAL)
+    for r, om, x in zip(rs[faster], Om[faster], per_r[faster]):
+        text += (f"At r = {r:g} m (λ = {r / res.curves[f'r={r:g}'].params.l:.2g}) the peak, at Ω = {om:.3f}, is "
+                 f"{x / per_r[0]:.2g}× the proportional value: beyond first order in λ the stiffness term "
+                 "ω²p²q varies at 2ω and amplifies the resonance parametrically. ")
+    text += _small_deflection_text(rs, peaks, res.curves[f"r={rs[0]:g}"].params.l)
     return ClaimCheck(
         "§3.4 (Fig. 7) and §5: the resonance peak amplifies as the crank length increases.",
-        "Peak near Ω = 1: " + ", ".join(f"{1e3 * a:.3g} mm" for a in peaks) + " for r = "
-        + ", ".join(f"{r:g}" for r in rs) + f" m - about proportional to r (peak/r = {per_r.min():.3g}-"
-        f"{per_r.max():.3g}), since the forcing ω²F(θ) scales with r. (Above a few cm the linear "
-        "model's amplitude exceeds l/10, beyond small deflections.)",
-        holds, "fig07_parameter_dependence.png")
+        text, holds, "fig07_parameter_dependence.png")
 
 
 def claim_instability_large_r(res: ConstantSpeedResult) -> ClaimCheck:
     cr = res.critical
-    crit = cr.critical
-    stable = cr.r[np.isnan(crit)]
-    unstable = cr.r[np.isfinite(crit)]
-    holds = bool(unstable.size and (not stable.size or stable.max() < unstable.min()))
+    crit, top = cr.critical, cr.Omega[-1]
+    stable = np.isnan(crit)
+    holds = bool((~stable).any() and (not stable.any() or cr.r[stable].max() < cr.r[~stable].min()))
     return ClaimCheck(
         "§3.4: a large enough crank length leads to instability of the mechanism at high speeds.",
-        f"Over Ω ≤ {cr.Omega[-1]:g}: stable for r ≤ {stable.max() if stable.size else float('nan'):.3g} m, "
-        f"unstable above a critical speed for r ≥ {unstable.min() if unstable.size else float('nan'):.3g} m. "
-        "Mechanism: the rod turns at ψ̇ = p θ̇ and spin softening ω²p² lowers its stiffness; the response "
-        "diverges once ω₁² − ω²⟨p²⟩ < 0, i.e. Ω > 1/√(1 − √(1 − λ²)) (dashed line).",
+        f"{_scan_text(cr)} Mechanism: the rod turns at ψ̇ = p θ̇ and spin softening ω²p² lowers its "
+        "stiffness; the response diverges once ω₁² − ω²⟨p²⟩ < 0, i.e. Ω > 1/√(1 − √(1 − λ²)) (dashed line), "
+        f"a speed that falls as r grows: a longer crank reaches it at a lower speed (scan up to Ω = {top:g}).",
         holds, "fig07b_critical_speed.png")
+
+
+def _scan_text(cr: Critical) -> str:
+    """Which crank lengths turned unstable within the scan, and why the others did not."""
+    crit, top = cr.critical, cr.Omega[-1]
+    stable = np.isnan(crit)
+    if not stable.any():
+        return f"Every scanned crank length (r = {cr.r.min():.3g}-{cr.r.max():.3g} m) turns unstable below Ω = {top:g}."
+    text = (f"Unstable above a critical speed within the scanned Ω ≤ {top:g} for r ≥ {cr.r[~stable].min():.3g} m."
+            if (~stable).any() else f"No crank length turns unstable within the scanned Ω ≤ {top:g}.")
+    beyond = stable & (cr.estimate > top)
+    if beyond.any():
+        rb = cr.r[beyond]
+        est = cr.estimate[beyond]
+        spread = (f"Ω = {est.min():.3g} (r = {rb.max():.3g} m) to {est.max():.3g} (r = {rb.min():.3g} m)"
+                  if rb.size > 1 else f"Ω = {est[0]:.3g}")
+        text += (f" The shorter cranks (r ≤ {rb.max():.3g} m) show no instability only because the scan stops "
+                 f"at Ω = {top:g}: their divergence estimate, {spread}, lies beyond it.")
+    inside = stable & ~beyond
+    if inside.any():
+        text += (f" r = {', '.join(f'{x:.3g}' for x in cr.r[inside])} m stayed stable up to Ω = {top:g} although "
+                 "the divergence estimate lies inside the scan.")
+    return text
 
 
 def claim_critical_speed_decreases(res: ConstantSpeedResult) -> ClaimCheck:
@@ -401,16 +487,36 @@ def claim_critical_speed_decreases(res: ConstantSpeedResult) -> ClaimCheck:
     sel = np.isfinite(cr.critical)
     crit, r = cr.critical[sel], cr.r[sel]
     holds = bool(crit.size >= 2 and np.all(np.diff(crit) <= 1e-9))
-    est = divergence_speed(r / res.curves[f"r={TABLE_R:g}"].params.l)
     pairs = ", ".join(f"{c:.2f} (r = {x:.3g} m)" for c, x in list(zip(crit, r))[:: max(1, len(r) // 5)])
-    jump = r[crit < 0.8 * est]
-    tail = (f" From r ≈ {jump.min():.3g} m the principal parametric tongue at Ω ≈ 1 opens first and the "
-            "critical speed drops below 1." if jump.size else "")
+    trend = "monotonically decreasing" if holds else "not monotonic"
     return ClaimCheck(
         "§3.4 and §5: increasing the crank length reduces the critical angular velocity.",
-        f"Critical Ω {pairs}: monotonically decreasing, close to the divergence estimate "
-        f"(ratio {np.min(crit / est):.2f}-{np.max(crit / est):.2f}).{tail}",
+        f"Critical Ω {pairs}: {trend}. {_ratio_text(cr)}",
         holds, "fig07b_critical_speed.png")
+
+
+def _ratio_range(ratio: np.ndarray) -> str:
+    return f"{ratio.min():.2f}-{ratio.max():.2f}" if ratio.size > 1 else f"{ratio[0]:.2f}"
+
+
+def _ratio_text(cr: Critical) -> str:
+    """The critical speeds against the divergence estimate: matched where the divergence
+    sets them, far below where the parametric tongue opens first."""
+    sel = np.isfinite(cr.critical)
+    ratio = cr.critical / cr.estimate
+    div, tongue = sel & ~cr.tongue, cr.tongue
+    parts = []
+    if div.any():
+        close = bool(np.all(np.abs(ratio[div] - 1.0) <= MATCHES))
+        verb = "matches" if close else "departs from"
+        where = f"r < {cr.tongue_onset:.3g} m" if tongue.any() else "every unstable crank length"
+        parts.append(f"For {where} the critical speed {verb} the spin-softening divergence estimate "
+                     f"(ratio {_ratio_range(ratio[div])}).")
+    if tongue.any():
+        parts.append(f"From r = {cr.tongue_onset:.3g} m the principal parametric tongue just below Ω = 1 opens "
+                     f"first: critical Ω = {cr.critical[tongue].min():.2f}-{cr.critical[tongue].max():.2f}, "
+                     f"{_ratio_range(ratio[tongue])} × the estimate.")
+    return " ".join(parts)
 
 
 def _max_rel_diff(a: Curve, b: Curve) -> float:
@@ -440,7 +546,7 @@ def claim_slider_mass_frequency_response(res: ConstantSpeedResult) -> ClaimCheck
         "§3.4 (Fig. 7): the frequency response depends on the slider mass.",
         f"Not in the paper's model: at imposed speed x_B does not depend on q, so m_s drops out of the rod "
         f"equations - the curves for m_s = {lo:g} and {hi:g} kg differ by {d_paper:.1e} (relative). Only with "
-        f"the axial-load option (beyond the paper, MODEL.md §4) does the slider's inertia load the rod, "
+        f"the axial-load option (beyond the paper, docs/model.md §7) does the slider's inertia load the rod, "
         f"softening it and exciting it parametrically (Hsieh & Shaw, the paper's ref. [2]): "
         f"{_axial_features(res, lo)}; {_axial_features(res, hi)}.",
         d_paper > SAME_RESPONSE, "fig07_parameter_dependence.png")
@@ -480,7 +586,7 @@ def claim_constant_speed_torque(res: ConstantSpeedResult) -> ClaimCheck:
     return ClaimCheck(
         "§3.4: with a constant crank speed the crank equation drops out; only the rod's equation remains.",
         f"With θ̇ imposed the θ row becomes the motor torque that imposes it: at Ω = {HOLD_SPEED} (Table 1) it "
-        f"peaks at {peak:.3g} N m in steady state, inside the {limit:g} N m motor limit of MODEL.md §5.",
+        f"peaks at {peak:.3g} N m in steady state, inside the {limit:g} N m motor limit of docs/model.md §10.",
         bool(np.all(np.isfinite(run.y))), "fig07_parameter_dependence.png")
 
 
@@ -503,7 +609,7 @@ def fact_second_resonance(res: ConstantSpeedResult) -> ClaimCheck:
         Om3, amp3 = c.peak(THIRD_BAND)
         extra = f" A third peak sits at Ω = {Om3:.3f} ({1e3 * amp3:.3g} mm): F(θ) has all harmonics for λ = 1/3."
     return ClaimCheck(
-        "MODEL.md §3/§7 (not in the paper): a second resonance near Ω ≈ 1/2.",
+        "docs/model.md §6 (not in the paper): a second resonance near Ω ≈ 1/2.",
         f"Table 1 (r = {TABLE_R:g} m): local peak of {1e3 * amp:.3g} mm at Ω = {Om:.3f} "
         f"({amp / main:.1%} of the Ω ≈ 1 peak): the forcing ω²F(θ) has a 2ω harmonic (from sin(θ + ψ) and "
         "p′), and the Hill term ω²p²q varies at 2ω, so the rod also resonates when 2ω = ω₁. Relative to the "
@@ -520,7 +626,7 @@ def fact_stable_below_divergence(res: ConstantSpeedResult) -> ClaimCheck:
         "Beyond the paper: for the Table 1 proportions (λ ≤ 1/3) the periodic response is stable up to "
         "the spin-softening divergence.",
         f"No unstable speed below Ω = 2 for r ≤ {TABLE_R:g} m; at r = {cr.r[i]:.3g} m the critical speed is "
-        f"Ω = {cr.critical[i]:.2f} (estimate {divergence_speed(cr.r[i] / 0.3):.2f}).",
+        f"Ω = {cr.critical[i]:.2f} (estimate {cr.estimate[i]:.2f}).",
         bool(np.all(ok)), "fig07b_critical_speed.png")
 
 

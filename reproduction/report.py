@@ -7,8 +7,9 @@ figures, the settings and the corrections the model makes to the paper.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple
 
 FIG_DPI = 120
 
@@ -49,16 +50,38 @@ def claims_table(checks: Iterable[ClaimCheck]) -> list[str]:
     return lines
 
 
-def write_report(path: Path, header: Sequence[str], sections: Sequence[tuple[str, list[ClaimCheck]]],
-                 notes: Sequence[tuple[str, Sequence[str]]], figures: Sequence[str]) -> None:
-    """Write REPORT.md: header lines, a summary count, one claims table per section,
-    free-text note sections (corrections, settings, provenance) and the figure gallery."""
-    all_checks = [c for _, checks in sections for c in checks]
-    held = sum(c.holds for c in all_checks)
-    lines = list(header)
-    lines += ["", f"**{held} of {len(all_checks)} checked claims hold in the model; "
-              f"{len(all_checks) - held} do not.**", ""]
-    for title, checks in sections:
+class ClaimCount(NamedTuple):
+    """How many rows hold: the paper's claims and the rows beyond the paper, kept apart."""
+
+    paper_held: int
+    paper_total: int
+    beyond_held: int
+    beyond_total: int
+
+    @classmethod
+    def of(cls, paper: Sequence[tuple[str, list[ClaimCheck]]],
+           beyond: Sequence[tuple[str, list[ClaimCheck]]]) -> ClaimCount:
+        p = [c for _, checks in paper for c in checks]
+        b = [c for _, checks in beyond for c in checks]
+        return cls(sum(c.holds for c in p), len(p), sum(c.holds for c in b), len(b))
+
+    @property
+    def headline(self) -> str:
+        """The summary sentence: the paper's claims only, the other rows counted apart."""
+        return (f"{self.paper_held} of the paper's {self.paper_total} checked claims hold in the model; "
+                f"{self.paper_total - self.paper_held} do not. Beyond the paper: {self.beyond_held} of "
+                f"{self.beyond_total} further checks hold.")
+
+
+def write_report(path: Path, header: Sequence[str], paper: Sequence[tuple[str, list[ClaimCheck]]],
+                 beyond: Sequence[tuple[str, list[ClaimCheck]]], notes: Sequence[tuple[str, Sequence[str]]],
+                 figures: Sequence[str]) -> ClaimCount:
+    """Write REPORT.md: header lines, the summary count (:class:`ClaimCount`), one claims
+    table per section (the paper's sections, then those beyond it), free-text note sections
+    (corrections, settings, provenance) and the figure gallery; returns the count."""
+    count = ClaimCount.of(paper, beyond)
+    lines = list(header) + ["", f"**{count.headline}**", ""]
+    for title, checks in (*paper, *beyond):
         lines += [f"## {title}", ""] + claims_table(checks) + [""]
     for title, body in notes:
         lines += [f"## {title}", ""] + list(body) + [""]
@@ -66,3 +89,4 @@ def write_report(path: Path, header: Sequence[str], sections: Sequence[tuple[str
     for name in figures:
         lines += [f"![{name}]({name})", ""]
     path.write_text("\n".join(lines))
+    return count

@@ -1,7 +1,7 @@
 """What the reproduction simulates: every grid, torque and horizon in one frozen dataclass.
 
 The paper gives no torque, horizon or grid for its figures; the values chosen here are
-stated in REPORT.md. :meth:`Settings.quick` is a reduced version of every study (for the
+stated in REPORT.md. :meth:`Settings.quick_settings` is a reduced version of every study (for the
 test suite and a fast look), with the same code paths.
 """
 
@@ -63,20 +63,32 @@ class Settings:
     """controller switched on after this time; zero input before (paper §4.1) [s]"""
     cl_omega_ref: float = 0.4
     """crank speed to hold, in units of omega_1 (paper §4.2)"""
+    cl_steady_decays: float = 12.0
+    """real-limit runs judged at the periodic steady state: settling time in rod decay times 1/(zeta omega_1)"""
+    cl_steady_periods: int = 5
+    """crank periods at the end over which the steady RMS is taken (and as many before, to check it settled)"""
     quick: bool = False
 
+    def __post_init__(self):
+        if not self.cl_steady_decays > 0:
+            raise ValueError(f"cl_steady_decays must be positive, got {self.cl_steady_decays!r}")
+        if isinstance(self.cl_steady_periods, bool) or not isinstance(self.cl_steady_periods, int) \
+                or self.cl_steady_periods < 1:
+            raise ValueError(f"cl_steady_periods must be a positive integer, got {self.cl_steady_periods!r}")
+
     @classmethod
-    def full(cls) -> "Settings":
+    def full(cls) -> Settings:
         return cls()
 
     @classmethod
-    def quick_settings(cls) -> "Settings":
+    def quick_settings(cls) -> Settings:
         """Every study on a small grid and short horizons (seconds instead of minutes)."""
         return replace(cls(), torques=(0.01, 0.05), free_horizon=40.0, steady_window=10.0,
                        fr_grid=(0.3, 1.3, 0.01), fr_transient_tc=8.0, fr_revolutions=1.0,
                        fr_crank_lengths=(0.003, 0.1), phase_horizon=10.0,
                        cs_crank_lengths=(0.05, 0.29, 4), cs_grid=((0.7, 1.1, 0.02), (1.2, 6.0, 0.2)),
-                       cs_horizon=10.0, cl_horizon=3.0, quick=True)
+                       cs_horizon=10.0, cl_horizon=3.0, cl_steady_decays=3.0,
+                       cl_steady_periods=2, quick=True)
 
     @property
     def fr_omegas(self) -> np.ndarray:

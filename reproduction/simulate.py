@@ -17,21 +17,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slidercrank_env.physics import SliderCrankModel, SliderCrankParams, advance
+from slidercrank_env.physics import SliderCrankModel, SliderCrankParams, advance, substeps
 
-ACCURACY = 0.3          # largest omega * h per RK4 sub-step (the physics' own stable_step rule)
 TWIN_OFFSET = 1e-9      # rad: initial crank-angle offset of the twin runs
 DIVERGED = 100.0        # |w(l/2)| beyond DIVERGED * l counts as unbounded growth
 SETTLED = 1e-2          # window-to-window change of the amplitude accepted as steady
 
 
-def n_substeps(params: SliderCrankParams, dt: float, crank_speed: float) -> int:
-    """RK4 sub-steps per ``dt`` so that h * max(omega_n, 2 crank_speed) <= ACCURACY.
+def n_substeps(model: SliderCrankModel, dt: float, crank_speed: float) -> int:
+    """RK4 sub-steps per ``dt``: the physics' rule (:func:`slidercrank_env.physics.substeps`,
+    omega h <= 0.3) applied to the faster of the highest mode and twice the crank speed.
 
-    The rod is forced at the crank speed and its harmonics (the 2 omega terms matter),
-    so the step follows the faster of the highest mode and twice the crank speed."""
-    fastest = max(float(params.omegas[-1]), 2.0 * abs(crank_speed), 1e-9)
-    return max(1, math.ceil(dt * fastest / ACCURACY - 1e-9))
+    The rod is forced at the crank speed and its harmonics (the 2 omega terms matter), so
+    the sub-step is also capped at the stable step scaled from omega_n to 2 crank_speed."""
+    p = model.params
+    forcing_step = p.stable_step * float(p.omegas[-1]) / max(2.0 * abs(crank_speed), 1e-9)
+    return substeps(model, dt, max_step=forcing_step)
 
 
 def _state(model: SliderCrankModel, columns: int) -> np.ndarray:
@@ -74,7 +75,7 @@ def free_crank(params: SliderCrankParams, torques, horizon: float, dt: float,
     volt = np.zeros(2 * K)
     tq = np.empty(2 * K)
     n_steps = int(round(horizon / dt))
-    n_sub = n_substeps(params, dt, max_speed)
+    n_sub = n_substeps(model, dt, max_speed)
     out = np.empty((n_steps + 1, 2 * model.n_dof, 2 * K))
     out[0] = Y
     for k in range(n_steps):
@@ -142,12 +143,12 @@ def _steady_band(params, w, transient_tc, revolutions, samples_per_period):
     zero, tq = np.zeros(B), np.empty(B)
     diverged = np.zeros(B, dtype=bool)
     chunk = 0.5
-    n_chunk = n_substeps(params, chunk, w.max())
+    n_chunk = n_substeps(model, chunk, w.max())
     for _ in range(math.ceil(transient_time(params, transient_tc) / chunk)):
         advance(model, Y, zero, zero, chunk, n_chunk, True, tq)
         _freeze(Y, w, params, diverged)
     dt = 2 * math.pi / (2 * w.max()) / samples_per_period
-    n_sub = n_substeps(params, dt, w.max())
+    n_sub = n_substeps(model, dt, w.max())
     windows = np.zeros((2, B))
     for amp in windows:
         for _ in range(math.ceil(revolutions * 2 * math.pi / w.min() / dt)):
@@ -197,7 +198,7 @@ def _growth_band(params, w, horizon, chunk, offset):
     size = math.sqrt(2 * (N - 1)) * offset
     delta = np.full((2 * (N - 1), B), offset)
     zero, tq = np.zeros(2 * B), np.empty(2 * B)
-    n_sub = n_substeps(params, chunk, w.max())
+    n_sub = n_substeps(model, chunk, w.max())
     n_chunks = max(3, math.ceil(horizon / chunk))
     log_growth = np.zeros((n_chunks, B))
     total = np.zeros(B)
@@ -225,7 +226,7 @@ def imposed_speed_run(params: SliderCrankParams, Omega: float, horizon: float,
     Y = _state(model, 1)
     Y[model.n_dof] = w
     dt = 2 * math.pi / (2 * w) / samples_per_period
-    n_sub = n_substeps(params, dt, w)
+    n_sub = n_substeps(model, dt, w)
     zero, tq = np.zeros(1), np.empty(1)
     n_steps = int(round(horizon / dt))
     out = np.empty((n_steps + 1, Y.shape[0]))
