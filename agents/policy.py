@@ -4,7 +4,9 @@ A run folder (or a shipped agent under ``agents/trained/NAME/``) holds ``model.z
 ``vecnormalize.pkl`` (observation statistics) and ``meta.json`` (algorithm, env id, env
 kwargs). :func:`load_agent` returns a :class:`NormalizedPolicy` that normalizes raw
 environment observations exactly as during training, so the generic evaluator can run it
-beside the baselines.
+beside the baselines. A residual agent (``meta.json`` holds a ``"residual"`` spec, see
+:mod:`agents.residual`) comes back as a :class:`~agents.residual.ResidualPolicy`: the base
+controller rebuilt from the spec plus the agent's correction.
 """
 
 from __future__ import annotations
@@ -65,8 +67,10 @@ def find_model_dir(path: str | Path) -> Path:
     return p
 
 
-def load_agent(path: str | Path) -> NormalizedPolicy:
-    """Load ``model.zip`` + ``vecnormalize.pkl`` + ``meta.json`` from a run or agent folder."""
+def load_agent(path: str | Path):
+    """Load ``model.zip`` + ``vecnormalize.pkl`` + ``meta.json`` from a run or agent folder:
+    a :class:`NormalizedPolicy`, or for a residual agent a
+    :class:`~agents.residual.ResidualPolicy` around one."""
     folder = find_model_dir(path)
     meta = json.loads((folder / "meta.json").read_text())
     algo = meta.get("algo")
@@ -88,7 +92,13 @@ def load_agent(path: str | Path) -> NormalizedPolicy:
             var = vecnorm.obs_rms.var.astype(np.float32)
         clip, eps = float(vecnorm.clip_obs), float(vecnorm.epsilon)
     meta.setdefault("name", folder.name)
-    return NormalizedPolicy(model, mean, var, clip, eps, meta)
+    agent = NormalizedPolicy(model, mean, var, clip, eps, meta)
+    if meta.get("residual") is None:
+        return agent
+    from .residual import ResidualPolicy, ResidualSpec
+
+    spec = ResidualSpec.from_dict(meta["residual"])
+    return ResidualPolicy(agent, spec.controller(meta["env_id"], meta.get("env_kwargs", {})), spec)
 
 
 def shipped_agents(root: str | Path | None = None) -> list[Path]:
