@@ -138,10 +138,15 @@ class AffineSteps:
 
     def condensed(self) -> CondensedPrediction:
         """:class:`CondensedPrediction` of w_1..w_T (cached)."""
-        return self._condensed
+        return self._maps[0]
+
+    def transition(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The map of the whole horizon, ``x_T = Phi @ x_0 + Gamma @ V + d``: Phi (2n, 2n),
+        Gamma (2n, T), d (2n,) (cached; over whole crank periods Phi is the monodromy matrix)."""
+        return self._maps[1]
 
     @cached_property
-    def _condensed(self) -> CondensedPrediction:
+    def _maps(self) -> tuple[CondensedPrediction, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         T, S = self.n_steps, self.n_state
         Phi = np.eye(S)
         Gam = np.zeros((S, T))
@@ -154,7 +159,7 @@ class AffineSteps:
             d = self.A[k] @ d + self.c[k]
             G[k], g[k] = self.C @ Phi, self.C @ d
             H[k, :k + 1] = self.C @ Gam[:, :k + 1]
-        return CondensedPrediction(G, H, g)
+        return CondensedPrediction(G, H, g), (Phi, Gam, d)
 
 
 def crank_angles(params: SliderCrankParams, theta0: float, omega: float, n_steps: int, dt: float,

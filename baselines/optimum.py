@@ -1,0 +1,345 @@
+"""The optimum: the lowest RMS w(l/2) that any controller can reach on the constant-speed task.
+
+With the crank speed prescribed, the deflections after the steps of an episode are an
+affine function of the start state and the voltages, ``w = G x_0 + H V + g``, exactly, for
+any number of modes (:mod:`baselines.linear_model`, read off the compiled integrator). So
+the lowest sum of w_k^2 over the steps that the protocol measures (k = 1..T, the env's time
+limit) under the actuator box |V| <= bound is a bounded linear least-squares problem,
+convex, solved to its exact active set by scipy's BVLS (:func:`box_least_squares`).
+
+:class:`Optimum` plays that plan: an oracle policy, evaluated with the same protocol as
+every other policy, whose RMS is the floor of each episode. :func:`periodic_optimum` gives
+the best steady-state RMS against the crank speed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from slidercrank_env.envs.actions import action_bound
+from slidercrank_env.envs.config import CONSTANT_SPEED, env_config, nominal_params
+from slidercrank_env.physics.params import unexpected_keywords_message
+
+from .base import describe_env
+from .linear_model import AffineSteps, constant_speed_steps, env_substeps, episode_steps
+
+
+def box_least_squares(H: np.ndarray, r: np.ndarray, bound: float) -> np.ndarray:
+    """argmin over |v_j| <= bound of ||H v + r||^2, solved to its exact active set.
+
+    A primal-dual interior-point method (Mehrotra predictor-corrector, dense Cholesky of
+    H^T H plus the barrier diagonal) finds the active set in a few tens of iterations
+    whatever its size; :func:`_polish` then fixes the active variables on their bounds and
+    solves the others by least squares on H's columns, releasing or adding variables until
+    the KKT conditions hold. Should that fail, scipy's BVLS solves the problem from scratch.
+    ``bound == 0`` gives zeros."""
+    if not (math.isfinite(bound) and bound >= 0):
+        raise ValueError(f"bound must be a finite non-negative number, got {bound!r}")
+    n = H.shape[1]
+    if bound == 0 or n == 0:
+        return np.zeros(n)
+    unit = H * bound  # in the variable v / bound, whose box is [-1, 1]
+    exact = _polish(unit, r, _interior_point(unit, r))
+    if exact is not None:
+        return exact * bound
+    from scipy.optimize import lsq_linear
+
+    res = lsq_linear(H, -r, bounds=(-bound, bound), method="bvls", tol=1e-12, max_iter=10 * n)
+    if res.status < 1:
+        raise RuntimeError(f"box_least_squares: BVLS did not converge: {res.message}")
+    return np.clip(res.x, -bound, bound)
+
+
+def _longest_step(pairs) -> float:
+    """Largest a <= 1 keeping every x + a dx >= 0 for the (x, dx) pairs."""
+    a = 1.0
+    for x, dx in pairs:
+        neg = dx < 0
+        if neg.any():
+            a = min(a, float(np.min(-x[neg] / dx[neg])))
+    return a
+
+
+def _newton_direction(factor, rd, s1, z1, s2, z2, t1, t2):
+    """Newton step of the box KKT system with complementarity targets s1 z1 = t1, s2 z2 = t2."""
+    from scipy.linalg import cho_solve
+
+    dv = cho_solve(factor, -rd - (t1 - s1 * z1) / s1 + (t2 - s2 * z2) / s2)
+    return dv, (t1 - s1 * z1 + z1 * dv) / s1, (t2 - s2 * z2 - z2 * dv) / s2
+
+
+def _interior_point(H: np.ndarray, r: np.ndarray, max_iter: int = 100, tol: float = 1e-13) -> np.ndarray:
+    """Near-optimal v for min ||H v + r||^2, |v| <= 1 (slacks s = 1 -+ v, multipliers z)."""
+    from scipy.linalg import cho_factor
+
+    Q, q = H.T @ H, H.T @ r
+    n = q.shape[0]
+    scale = max(1.0, float(np.max(np.abs(q))))
+    v = np.zeros(n)
+    z1, z2 = np.full(n, scale), np.full(n, scale)
+    for _ in range(max_iter):
+        s1, s2 = 1.0 - v, 1.0 + v
+        rd = Q @ v + q + z1 - z2
+        mu = (s1 @ z1 + s2 @ z2) / (2 * n)
+        if mu < tol * scale and np.max(np.abs(rd)) < tol * scale:
+            break
+        factor = cho_factor(Q + np.diag(z1 / s1 + z2 / s2))
+        zero = np.zeros(n)
+        dv, dz1, dz2 = _newton_direction(factor, rd, s1, z1, s2, z2, zero, zero)  # predictor
+        a = _longest_step(((s1, -dv), (s2, dv), (z1, dz1), (z2, dz2)))
+        mu_aff = ((s1 - a * dv) @ (z1 + a * dz1) + (s2 + a * dv) @ (z2 + a * dz2)) / (2 * n)
+        sigma_mu = (mu_aff / mu) ** 3 * mu
+        dv, dz1, dz2 = _newton_direction(factor, rd, s1, z1, s2, z2, sigma_mu + dv * dz1, sigma_mu - dv * dz2)
+        a = min(1.0, 0.99 * _longest_step(((s1, -dv), (s2, dv), (z1, dz1), (z2, dz2))))
+        v, z1, z2 = v + a * dv, z1 + a * dz1, z2 + a * dz2
+    return np.clip(v, -1.0, 1.0)
+
+
+def _polish(H: np.ndarray, r: np.ndarray, v: np.ndarray, max_rounds: int = 50) -> np.ndarray | None:
+    """The exact minimizer over |v| <= 1 near v (active-set refinement), or None."""
+    side = np.where(v > 1 - 1e-6, 1.0, np.where(v < -1 + 1e-6, -1.0, 0.0))  # +-1 on a bound, 0 free
+    tol = 1e-10 * max(1.0, float(np.max(np.abs(H.T @ r))))
+    for _ in range(max_rounds):
+        free = side == 0
+        x = side.copy()
+        if free.any():
+            x[free] = np.linalg.lstsq(H[:, free], -(r + H[:, ~free] @ side[~free]), rcond=None)[0]
+        out = free & (np.abs(x) > 1.0)
+        if out.any():
+            # move from the feasible v towards x until the first free variable meets its bound
+            step = np.min((np.sign(x[out]) - v[out]) / (x[out] - v[out]))
+            v = np.clip(v + step * (x - v), -1.0, 1.0)
+            hit = free & (np.abs(v) >= 1.0 - 1e-12)
+            side[hit] = np.sign(v[hit])
+            v[hit] = side[hit]
+            continue
+        v = x
+        grad = H.T @ (H @ v + r)
+        wrong = (side != 0) & (grad * side > tol)  # a bound variable that lowers the cost by moving inside
+        if not wrong.any():
+            return v
+        worst = np.argmax(np.where(wrong, grad * side, -np.inf))
+        side[worst] = 0.0
+    return None
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """The optimal episode: ``actions[k]`` (env units) is what the policy sends at step k,
+    ``voltages[k]`` [V] what acts over step k (the action of step k - delay), ``w`` [m] the
+    predicted deflection after each step, ``open_loop_w`` the same at zero voltage,
+    ``seconds`` the planning time."""
+
+    actions: np.ndarray
+    voltages: np.ndarray
+    w: np.ndarray
+    open_loop_w: np.ndarray
+    seconds: float
+
+    @property
+    def rms_w_mm(self) -> float:
+        return float(1e3 * np.sqrt(np.mean(self.w**2)))
+
+
+def plan_episode(steps: AffineSteps, x0: np.ndarray, voltage_limit: float, bound: float,
+                 delay: int = 0) -> EpisodePlan:
+    """The optimal plan over ``steps`` from x_0: actions in [-bound, bound], one unit =
+    ``voltage_limit`` volts, acting ``delay`` steps late (the first ``delay`` voltages are 0)."""
+    t0 = time.perf_counter()
+    T = steps.n_steps
+    cp = steps.condensed()
+    free = cp.G @ np.asarray(x0, dtype=np.float64) + cp.g
+    w_scale = max(float(np.max(np.abs(free))), 1e-30)
+    d = min(int(delay), T)
+    H = cp.H[:, d:] * (voltage_limit / w_scale)
+    a = box_least_squares(H, free / w_scale, float(bound))
+    voltages = np.zeros(T)
+    voltages[d:] = a * voltage_limit
+    actions = np.zeros(T)
+    actions[:T - d] = a
+    w = free + cp.H[:, d:] @ voltages[d:]
+    return EpisodePlan(actions=actions, voltages=voltages, w=w, open_loop_w=free, seconds=time.perf_counter() - t0)
+
+
+def check_convex(env_id: str, config: Mapping[str, Any]) -> None:
+    """ValueError saying why, where the optimum is not the convex problem above."""
+    from slidercrank_env.envs.config import task_id
+
+    if task_id(env_id) != CONSTANT_SPEED:
+        raise ValueError(f"env: the optimum needs the prescribed crank speed ({CONSTANT_SPEED}); on {env_id} the "
+                         f"crank is free, the rod's response is nonlinear in the inputs and the problem is not convex")
+    if config["params"].get("axial_load", False):
+        raise ValueError("params: with axial_load=True the prescribed-speed rod is nonlinear in q (MODEL.md §7): "
+                         "the optimum's problem is not convex")
+
+
+class Optimum:
+    """Oracle: the episode's optimal voltage plan, with stable-baselines3's ``predict``.
+
+    Applies to ``SliderCrankConstantSpeed-v0``. At an episode's first ``predict`` it reads
+    the TRUE start state, the episode's parameters (drawn ones with ``randomize``), speed,
+    ``dt`` and sub-steps from the env it was bound to, solves the episode
+    (:func:`plan_episode`: minimum of the sum of w(l/2)^2 after each of the time limit's
+    steps, actions within the action box), and then plays the plan open loop: each call
+    returns the next planned action (float64, shape (1,)), whatever the observation.
+
+    Binding: the protocol (:func:`slidercrank_env.evaluation.rollout`) calls
+    ``bind_episode(env)`` after every reset with the env it steps; a ``predict`` with
+    ``episode_start`` true and no binding since the last episode raises ``RuntimeError``.
+    One env at a time: observations must be single, not batched. The state is the step
+    index of the episode.
+
+    Where the problem is not the convex one it raises ``ValueError`` at construction: the
+    free crank (``SliderCrank-v0``) and the axial-load option (geometric stiffness quadratic
+    in q). Supported, because the dynamics stay affine: gravity, any ``n_modes``,
+    ``randomize`` (read per episode), ``omega_ref_range``, ``action_delay`` (the first
+    ``delay`` voltages are zero, the last ``delay`` actions act after the episode and are 0),
+    ideal actuators (the box ±1000 limits: a bounded, nearly unconstrained problem), and any
+    ``observation`` or ``obs_noise``: the oracle reads the true state, and noise on what a
+    controller observes does not change which voltage sequences it can apply, so the
+    optimum stays the floor of every controller on those episodes.
+    """
+
+    name = "optimum"
+    supports = (True,)
+
+    def __init__(self, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any):
+        if options:
+            raise TypeError(unexpected_keywords_message("Optimum", sorted(options), []))
+        self.env_info = info = describe_env(env, env_kwargs)
+        check_convex(CONSTANT_SPEED if info.prescribed else "SliderCrank-v0", info.config)
+        self.bound = float(info.action_high[-1])
+        self._env = None
+        self._armed = False
+        self.plan: EpisodePlan | None = None
+        self.plan_seconds: list[float] = []
+
+    @classmethod
+    def applies(cls, env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> bool:
+        """Whether the optimum's problem is the convex one on this task."""
+        try:
+            check_convex(env_id, env_config(env_id, **dict(env_kwargs or {})))
+        except ValueError:
+            return False
+        return True
+
+    def bind_episode(self, env) -> None:
+        """Give the oracle the env of the episode that was just reset (its true state)."""
+        self._env = env
+        self._armed = True
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """SB3 protocol: ``(action (1,), state (1,) = steps played)``."""
+        if np.ndim(observation) != 1:
+            raise ValueError(f"observation: the optimum plays one env, give a single observation, got shape "
+                             f"{np.shape(observation)}")
+        start = state is None or bool(np.any(episode_start))
+        if start:
+            self._start_episode()
+            k = 0
+        else:
+            k = int(np.asarray(state, dtype=np.float64).reshape(-1)[0])
+        actions = self.plan.actions
+        a = actions[k] if k < actions.shape[0] else 0.0
+        return np.array([a], dtype=np.float64), np.array([k + 1.0])
+
+    def _start_episode(self) -> None:
+        if not self._armed:
+            raise RuntimeError("optimum: an oracle needs the episode's env: call bind_episode(env) after each reset "
+                               "(slidercrank_env.evaluation.rollout does)")
+        self._armed = False
+        env = self._env
+        u = env.unwrapped
+        check_convex(CONSTANT_SPEED if u.layout.prescribed else "SliderCrank-v0", u.config)
+        t0 = time.perf_counter()
+        steps, x0 = episode_steps(env)
+        p = u.episode_params
+        self.plan = plan_episode(steps, x0, p.voltage_limit, action_bound(u.config["ideal_actuators"]),
+                                 u.config["action_delay"])
+        self.plan_seconds.append(time.perf_counter() - t0)
+
+    def __repr__(self) -> str:
+        return f"Optimum(env={self.env_info.env_id!r})"
+
+
+# ----- the periodic steady state -------------------------------------------------------------------
+def _cycle(period: float, dt: float, max_periods: int, max_steps: int) -> tuple[int, int]:
+    """(crank periods m, control steps M) of the periodic problem: the hold period m P / M
+    closest to dt, M at most max(max_steps, the steps of one period)."""
+    best = None
+    for m in range(1, max_periods + 1):
+        M = max(1, round(m * period / dt))
+        if m > 1 and M > max_steps:
+            break
+        err = abs(m * period / M - dt)
+        if best is None or err < best[0] - 1e-15:
+            best = (err, m, M)
+    return best[1], best[2]
+
+
+def periodic_optimum(omega_ratio: float, env_kwargs: Mapping[str, Any] | None = None, *,
+                     voltage_bound: float | None = None, max_periods: int = 4, max_steps: int = 1000) -> dict:
+    """Best steady-state RMS and peak w(l/2) at crank speed Omega = omega_ratio omega_1 under
+    |V| <= bound, with the task's nominal parameters and actuators (``env_kwargs`` as for
+    ``gym.make("SliderCrankConstantSpeed-v0")``; ``omega_ref`` is set here, ``randomize`` is
+    ignored) and ``voltage_bound`` [V] overriding the bound (0 = the open loop).
+
+    Method: the periodic problem. The step maps are periodic in the crank angle, so over m
+    crank periods of M held voltages the state returns, ``x_M = Phi x_0 + Gamma V + d`` with
+    ``x_M = x_0``: x_0 = (I - Phi)^-1 (Gamma V + d), and the deflections after the M steps are
+    affine in V alone; their least sum of squares under the box is one bounded
+    least-squares problem (:func:`box_least_squares`). This is the best steady average: the
+    problem is convex and periodic, so averaging the period-long pieces of any bounded
+    long-run trajectory gives a periodic one whose mean square is no larger. The
+    voltage is held over dt' = m P / M with m <= ``max_periods`` periods chosen so that dt'
+    is the closest to the env's dt (exact where P / dt is rational with a small
+    denominator), M at most ``max_steps`` unless one period needs more.
+
+    Returns a dict: ``rms_w_mm``, ``peak_w_mm`` (RMS and peak |w| over the samples after
+    each step of the RMS-optimal orbit), ``open_loop_rms_w_mm``, ``open_loop_peak_w_mm``
+    (the same orbit at V = 0), ``saturation`` (fraction of steps at the bound), the inputs
+    ``omega_ratio``, ``omega`` [rad/s], ``voltage_bound`` [V], and ``n_periods``,
+    ``steps_per_cycle``, ``dt`` (the hold period used [s]), ``floquet_radius`` (largest
+    |eigenvalue| of the open-loop monodromy matrix over one period) and
+    ``open_loop_stable`` (it is below 1: the open-loop orbit attracts).
+    """
+    kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k not in ("omega_ref", "omega_ref_range",
+                                                                             "randomize")}
+    cfg = env_config(CONSTANT_SPEED, **kwargs, omega_ref=omega_ratio)
+    check_convex(CONSTANT_SPEED, cfg)
+    if isinstance(max_periods, bool) or not isinstance(max_periods, int) or max_periods < 1:
+        raise ValueError(f"max_periods must be a positive integer, got {max_periods!r}")
+    params = nominal_params(cfg)
+    if voltage_bound is None:
+        bound = action_bound(cfg["ideal_actuators"]) * params.voltage_limit
+    else:
+        bound = float(voltage_bound)
+        if not (math.isfinite(bound) and bound >= 0):
+            raise ValueError(f"voltage_bound must be a finite non-negative voltage in V, got {voltage_bound!r}")
+    omega = cfg["omega_ref"] * params.omega_1
+    period = 2 * math.pi / omega
+    m, M = _cycle(period, cfg["dt"], max_periods, max_steps)
+    dt = m * period / M
+    steps = constant_speed_steps(params, 0.0, omega, M, dt, env_substeps(params, omega, dt))
+    cp = steps.condensed()
+    Phi, Gam, d = steps.transition()
+    lift = np.linalg.solve(np.eye(steps.n_state) - Phi, np.hstack([Gam, d[:, None]]))
+    Hp = cp.G @ lift[:, :M] + cp.H
+    gp = cp.G @ lift[:, M] + cp.g
+    w_scale = max(float(np.max(np.abs(gp))), 1e-30)
+    v = box_least_squares(Hp / w_scale, gp / w_scale, bound)
+    w = Hp @ v + gp
+    radius = float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / m)
+    return {
+        "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound,
+        "rms_w_mm": float(1e3 * np.sqrt(np.mean(w**2))), "peak_w_mm": float(1e3 * np.max(np.abs(w))),
+        "open_loop_rms_w_mm": float(1e3 * np.sqrt(np.mean(gp**2))), "open_loop_peak_w_mm": float(1e3 * np.max(np.abs(gp))),
+        "saturation": float(np.mean(np.abs(v) >= bound * (1 - 1e-9))),
+        "n_periods": m, "steps_per_cycle": M, "dt": dt, "floquet_radius": radius, "open_loop_stable": radius < 1.0,
+    }
