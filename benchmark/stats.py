@@ -158,6 +158,22 @@ def performance_profile(scores, taus: Sequence[float], *, higher_is_better: bool
     return PerformanceProfile(t, point, lo, hi, bool(higher_is_better))
 
 
+def tau_grid(matrices: Sequence, n: int = 41) -> np.ndarray:
+    """``n`` thresholds evenly spaced from the lowest to the highest finite score of all
+    ``matrices`` (the x axis shared by the profiles of several policies).
+
+    >>> tau_grid([[[1.0, 2.0]], [[3.0, np.nan]]], n=3).tolist()
+    [1.0, 2.0, 3.0]
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    values = np.concatenate([np.asarray(m, dtype=np.float64).ravel() for m in matrices]) if len(matrices) else np.array([])
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        raise ValueError("matrices must hold at least one finite score")
+    return np.linspace(values.min(), values.max(), int(n))
+
+
 def plot_performance_profiles(profiles: Mapping[str, PerformanceProfile], path: str | Path, *, xlabel: str,
                               title: str | None = None) -> Path:
     """One figure: every profile as a line with its band; written to ``path`` (PNG, SVG, ...)."""

@@ -152,12 +152,15 @@ def test_non_finite_scores_give_nan_and_bad_arguments_raise():
 
 
 def test_profile_figure(tmp_path):
-    taus = np.linspace(0, 8, 17)
+    taus = stats.tau_grid([KNOWN, KNOWN + 1], n=17)
+    assert taus[0] == KNOWN.min() and taus[-1] == KNOWN.max() + 1
+    with pytest.raises(ValueError, match="finite"):
+        stats.tau_grid([[np.nan]])
     profiles = {"a": stats.performance_profile(KNOWN, taus, reps=200),
                 "b": stats.performance_profile(KNOWN + 1, taus, reps=200)}
     path = stats.plot_performance_profiles(profiles, tmp_path / "fig" / "profile.png", xlabel="score")
     assert path.is_file() and path.stat().st_size > 5000
-    assert json.loads(json.dumps(profiles["a"].to_dict()))["fraction"][0] == 1.0
+    assert json.loads(json.dumps(profiles["a"].to_dict()))["fraction"][0] == 1 - 1 / KNOWN.size  # the minimum is not above itself
 
 
 def _run_folder(root: Path, name: str, seed: int) -> Path:
