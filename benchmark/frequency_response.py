@@ -25,7 +25,9 @@ Reference curves: ``open-loop (rod)``, the steady response of the rod itself at 
 imposed crank speed and zero voltage, integrated with the compiled model over the same
 settling time and window with no failure bound (so the resonance peaks show, beyond the
 env's l/10 limit); and the periodic optimum (``baselines.optimum.periodic_optimum``)
-where that module exists. On ``SliderCrank-v0`` the x-axis is the *reference* speed.
+where that module exists (the ``optimum`` oracle itself, which plans one episode on the
+true state, is not run as a policy here: this curve is its steady-state counterpart). On
+``SliderCrank-v0`` the x-axis is the *reference* speed.
 
 Writes under ``--out`` (default ``results/frequency_response``): ``frequency_response.csv``
 (one row per policy and speed), ``frequency_response.json`` (protocol, command, notices,
@@ -252,20 +254,30 @@ def open_loop_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, proto
     return curve
 
 
-def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray) -> tuple[Curve | None, str]:
-    """The periodic optimum per speed (``baselines.optimum.periodic_optimum``), or a notice."""
+def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
+                      progress: bool = False) -> tuple[Curve | None, str]:
+    """The periodic optimum per speed (``baselines.optimum.periodic_optimum``: the least
+    steady-state RMS any voltage sequence reaches at the imposed crank speed), or a notice
+    why it is missing. On ``SliderCrank-v0`` it is the imposed-speed optimum of the same rod."""
+    from tqdm.auto import tqdm
+
     try:
         from baselines.optimum import periodic_optimum
     except ImportError:
         return None, f"{OPTIMUM_REFERENCE}: baselines.optimum.periodic_optimum is not available, curve skipped"
     K = len(ratios)
     rms, peak = np.full(K, np.nan), np.full(K, np.nan)
-    for i, om in enumerate(ratios):
-        result = periodic_optimum(float(om), {**env_kwargs, "omega_ref": float(om)})
-        rms[i], peak[i] = float(result["rms_w_mm"]), float(result["peak_w_mm"])
+    kwargs = {k: v for k, v in env_kwargs.items() if k in ("params", "ideal_actuators", "dt")}
+    try:
+        for i, om in enumerate(tqdm(ratios, desc=OPTIMUM_REFERENCE, unit="speed", disable=not progress)):
+            result = periodic_optimum(float(om), kwargs)
+            rms[i], peak[i] = float(result["rms_w_mm"]), float(result["peak_w_mm"])
+    except ValueError as err:
+        return None, f"{OPTIMUM_REFERENCE}: not defined here ({err}), curve skipped"
     nan = np.full(K, np.nan)
+    note = "imposed crank speed" + ("" if task_id(env_id) == CONSTANT_SPEED else " (the free crank's rod)")
     return Curve(OPTIMUM_REFERENCE, "reference", np.asarray(ratios, dtype=np.float64), rms, peak,
-                 np.zeros(K, dtype=bool), nan, nan.copy(), nan.copy(), note=f"env {task_id(env_id)}"), ""
+                 np.zeros(K, dtype=bool), nan, nan.copy(), nan.copy(), note=note), ""
 
 
 # ----- outputs -------------------------------------------------------------------------------
@@ -387,11 +399,11 @@ def _run(args: argparse.Namespace) -> int:
     env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
     ratios = default_speeds() if args.speeds is None else parse_speeds(args.speeds)
     protocol = SteadyState(settle_decays=args.settle_decays, min_window_s=args.window)
-    entries, notices = select(args.policies, env_id, env_kwargs)
+    entries, notices = select(args.policies, env_id, env_kwargs, oracles="never")
     curves = sweep_entries(entries, env_id, ratios, protocol, task_kwargs(env_kwargs), progress=not args.no_progress)
     if not args.no_references:
         curves.append(open_loop_reference(env_id, task_kwargs(env_kwargs), ratios, protocol))
-        optimum, notice = optimum_reference(env_id, env_kwargs, ratios)
+        optimum, notice = optimum_reference(env_id, task_kwargs(env_kwargs), ratios, not args.no_progress)
         if optimum is not None:
             curves.append(optimum)
         if notice:

@@ -23,6 +23,9 @@ import numpy as np
 
 from slidercrank_env.envs.config import task_id
 
+#: Oracles: they read the true episode (state, drawn parameters) instead of planning on a
+#: nominal model; a sweep takes them only where it says so (``select(oracles=...)``).
+ORACLES = ("optimum",)
 #: gym.make kwargs that describe the distribution of episodes, not the task.
 DISTRIBUTION_KEYS = ("omega_ref", "omega_ref_range", "randomize", "obs_noise", "action_delay")
 
@@ -117,13 +120,15 @@ def _agent_entry(spec: str, env_id: str, common: dict, explicit: bool) -> Policy
 
 
 def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
-           agents_root: Path | None = None) -> tuple[list[PolicyEntry], list[str]]:
+           agents_root: Path | None = None, oracles: str = "explicit") -> tuple[list[PolicyEntry], list[str]]:
     """The policies of a sweep and the notices about specs left out.
 
     ``specs=None``: every baseline applicable to ``env_id`` and every shipped agent
     (``agents/trained``) trained on that task with the same task kwargs. Named baselines
     that are not registered (``mpc``, ``optimum`` before they exist) are skipped with a
-    notice; an unknown name or an agent of another task raises ``ValueError``."""
+    notice; an unknown name or an agent of another task raises ``ValueError``. The
+    :data:`ORACLES` run when named (``oracles="explicit"``), never (``"never"``: the
+    sweep shows them another way), and are left out of the default list."""
     import baselines
 
     common = task_kwargs(env_kwargs)
@@ -134,6 +139,9 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
     if specs is None:
         specs = applicable + [str(p) for p in _agent_folders(agents_root)]
     for spec in specs:
+        if spec in ORACLES and (oracles == "never" or not explicit):
+            notices.append(f"{spec}: an oracle (reads the true episode), not run as a policy here")
+            continue
         if spec.endswith(".zip") or is_agent_folder(spec):
             entry = _agent_entry(spec, env_id, common, explicit)
             if entry is not None:

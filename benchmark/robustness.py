@@ -14,7 +14,9 @@ nominal rod's orbit. Every condition, the nominal one included, passes the same
 ``randomize`` keys (factor 1 where unperturbed), so all of them draw the same initial
 states from a seed. The controllers are built once per policy on the nominal task: the
 model-based ones plan with their nominal model (``nominal_params`` = the nominal plant),
-and none of them is told about the perturbation, the noise or the delay.
+and none of them is told about the perturbation, the noise or the delay. The ``optimum``
+oracle, which plans on the true perturbed episode, runs only when named in ``--policies``
+(as the floor of each plant, not as a controller with a nominal model).
 
 Robustness score (:data:`SCORE_DEFINITION`): the fraction of the perturbed conditions (all
 but the nominal) on which the policy fails in no episode and its mean RMS w(l/2) is at
@@ -194,13 +196,15 @@ def _finite(obj):
 
 
 def summary_table(results: list[PolicyResult]) -> list[str]:
-    lines = ["| policy | nominal RMS [mm] | worst RMS ratio | conditions failed | robustness score |", "|---|---|---|---|---|"]
+    lines = ["| policy | nominal RMS [mm] | nominal failure rate | worst RMS ratio | conditions failed | "
+             "robustness score |", "|---|---|---|---|---|---|"]
     for res in results:
         ratios = [r["rms_ratio"] for r in res.rows if r["group"] != "nominal"]
         failed = sum(r["failure_rate"] > 0 for r in res.rows if r["group"] != "nominal")
         worst = max(ratios) if ratios else math.nan
-        lines.append(f"| {res.entry.name} | {res.nominal_rms:.2f} | {worst:.2f} | {failed}/{len(ratios)} | "
-                     f"{res.score:.2f} |")
+        nominal_failed = next(r["failure_rate"] for r in res.rows if r["group"] == "nominal")
+        lines.append(f"| {res.entry.name} | {res.nominal_rms:.2f} | {nominal_failed:.2f} | {worst:.2f} | "
+                     f"{failed}/{len(ratios)} | {res.score:.2f} |")
     return lines
 
 
@@ -298,7 +302,8 @@ def _run(args: argparse.Namespace) -> int:
     grid = default_grid(tuple(args.params), tuple(args.factors), tuple(args.noise), tuple(args.delays),
                         not args.no_corners)
     seeds = E.default_seeds(args.episodes, args.seed_start)
-    entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")))
+    entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")),
+                              oracles="explicit")
     results = []
     with tqdm(total=len(entries) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
               mininterval=1.0) as bar:

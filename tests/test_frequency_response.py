@@ -30,7 +30,8 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     rows = _rows(out / "frequency_response.csv")
     assert tuple(rows[0]) == F.COLUMNS
     names = {r["policy"] for r in rows}
-    assert names == {"open-loop", "fl", F.OPEN_LOOP_REFERENCE}
+    optimum = {F.OPTIMUM_REFERENCE} if _has_optimum() else set()
+    assert names == {"open-loop", "fl", F.OPEN_LOOP_REFERENCE} | optimum
     for r in rows:
         assert np.isfinite(float(r["rms_w_mm"])) and float(r["peak_w_mm"]) >= float(r["rms_w_mm"]) > 0
     by = {(r["policy"], float(r["omega_ratio"])): r for r in rows}
@@ -43,6 +44,9 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     assert {c["name"] for c in data["curves"]} == names
     assert any("periodic optimum" in n for n in data["notices"]) != _has_optimum()
     assert (out / "frequency_response.png").stat().st_size > 10_000
+    if optimum:  # the floor of the steady states, below the open loop's (which starts on its orbit)
+        for om in (0.3, 0.4):
+            assert float(by[(F.OPTIMUM_REFERENCE, om)]["rms_w_mm"]) < float(by[("open-loop", om)]["rms_w_mm"])
 
 
 def _has_optimum() -> bool:
