@@ -58,6 +58,7 @@ STEADY_RUNS = {
     "open_steady": (CONSTANT_SPEED, "open-loop", False, {}),
 }
 NEAR_OPTIMUM = 0.10  # "close to the best": steady RMS within this fraction above the periodic optimum
+SETTLE_BAND = 0.02   # settled: the RMS of every later crank period within this fraction of the steady RMS
 
 
 @dataclass
@@ -100,6 +101,7 @@ class SteadyState:
     rms_before: float        # over as many periods just before (settling check)
     peak: float
     rms_first: float         # over the first Settings.cl_horizon s (the episodes of Figs. 10-13)
+    settled_after: float     # s after switch-on from which every crank period's RMS is within SETTLE_BAND
     periods: int
     horizon: float           # episode length [s]
     saturation: float        # fraction of steps clipped over the window
@@ -143,8 +145,13 @@ def steady_state(tr: Trace, settings: Settings) -> SteadyState:
                          f"{settings.cl_steady_periods} crank periods")
     w = tr.w_mid
     first = (tr.t > 0) & (tr.t <= settings.cl_horizon + 1e-9)
-    return SteadyState(rms=_rms(w[-n:]), rms_before=_rms(w[-2 * n:-n]), peak=float(np.max(np.abs(w[-n:]))),
-                       rms_first=_rms(w[first]), periods=settings.cl_steady_periods, horizon=float(tr.t[-1]),
+    rms = _rms(w[-n:])
+    t_end, per_period = period_rms(tr, crank_period(settings, tr.omega_1))
+    off = np.flatnonzero(np.abs(per_period / rms - 1.0) > SETTLE_BAND)
+    settled = (t_end[off[-1]] if off.size else 0.0) - tr.switch_on
+    return SteadyState(rms=rms, rms_before=_rms(w[-2 * n:-n]), peak=float(np.max(np.abs(w[-n:]))),
+                       rms_first=_rms(w[first]), settled_after=max(float(settled), 0.0),
+                       periods=settings.cl_steady_periods, horizon=float(tr.t[-1]),
                        saturation=float(np.mean(tr.saturated[-n:])))
 
 
@@ -514,29 +521,42 @@ def _optimum_detail(optimum: dict) -> str:
     return f" ({'; '.join(parts)})" if parts else ""
 
 
+def period_rms(tr: Trace, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """(end time [s], RMS |w(l/2)| [m]) over each whole crank period of ``tr``."""
+    edges = np.round(np.arange(0.0, tr.t[-1] + 1e-9, period) / tr.dt).astype(int) + 1
+    ends = edges[1:][edges[1:] <= tr.t.size]
+    starts = edges[:-1][:ends.size]
+    return tr.t[ends - 1], np.array([_rms(tr.w_mid[i:j]) for i, j in zip(starts, ends)])
+
+
 def _fig12b(res: ClosedLoopResult, out: Path) -> str:
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.5))
-    names = (("open_steady", "open loop", dict(color="0.6")),
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.8))
+    names = (("open_steady", "open loop", dict(color="0.5")),
              *((n, f"{label}, 1000 V", {}) for n, label in STEADY_LABELS.items()))
     for name, label, kw in names:
         tr, st = res.traces[name], res.steady[name]
-        a.plot(tr.t, 1e3 * tr.w_mid, lw=0.4, label=label, **kw)
-        last = tr.t >= tr.t[-1] - st.periods * crank_period(res.settings, tr.omega_1)
-        line, = b.plot(tr.t[last], 1e3 * tr.w_mid[last], lw=0.8, label=f"{label}: RMS {_mm(st.rms)}", **kw)
+        period = crank_period(res.settings, tr.omega_1)
+        t_end, rms = period_rms(tr, period)
+        line, = a.plot(t_end, 1e3 * rms, "o-", ms=2.5, lw=0.8, label=label, **kw)
+        last = tr.t >= tr.t[-1] - st.periods * period
+        b.plot(tr.t[last], 1e3 * tr.w_mid[last], lw=0.8, color=line.get_color(), label=f"{label}: RMS {_mm(st.rms)}")
         b.axhline(1e3 * st.rms, color=line.get_color(), ls=":", lw=0.8)
     if res.optimum is not None:
-        b.axhline(float(res.optimum["rms_w_mm"]), color="k", ls="--", lw=1,
-                  label=f"periodic optimum |V| ≤ 1000 V: RMS {float(res.optimum['rms_w_mm']):.3g} mm")
+        best = float(res.optimum["rms_w_mm"])
+        for x in (a, b):
+            x.axhline(best, color="k", ls="--", lw=1, label=f"periodic optimum |V| ≤ 1000 V: RMS {best:.3g} mm")
     a.axvline(res.settings.cl_horizon, color="k", ls=":", lw=0.8)
-    a.set_title(f"(a) whole episode (dotted: the {res.settings.cl_horizon:g} s of Figs. 10-13)", fontsize=10)
+    a.set_ylabel("RMS w(l/2) over each crank period [mm]")
+    a.set_title(f"(a) settling (dotted: the {res.settings.cl_horizon:g} s episodes of Figs. 10-13)", fontsize=10)
+    b.set_ylabel("mid-span deflection w(l/2) [mm]")
     b.set_title("(b) the last crank periods: periodic steady state (dotted: RMS)", fontsize=10)
     for x in (a, b):
         x.set_xlabel("time t [s]")
-        x.set_ylabel("mid-span deflection w(l/2) [mm]")
         x.grid(alpha=0.3)
-        x.legend(fontsize=7)
+    a.legend(fontsize=7)
+    b.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     fig.suptitle(f"Real limits at steady state: SliderCrankConstantSpeed-v0, ω = {res.settings.cl_omega_ref} ω₁",
                  fontsize=11)
     fig.tight_layout()
@@ -684,16 +704,18 @@ def _steady_protocol(res: ClosedLoopResult) -> str:
     s, st = res.settings, res.steady["open_steady"]
     change = max(v.change for v in res.steady.values())
     return (f"RMS w(l/2) over the last {st.periods} crank periods of {st.horizon:.0f} s episodes "
-            f"({s.cl_steady_decays:g} rod decay times 1/(ζω₁), ζ = 0.02), which differs by at most {change:.0e} "
-            f"(relative) from the {st.periods} periods before")
+            f"({s.cl_steady_decays:g} rod decay times 1/(ζω₁), ζ = 0.02, then the windows), which differs by at "
+            f"most {change:.0e} (relative) from the {st.periods} periods before; 'settled': every later crank "
+            f"period's RMS within {SETTLE_BAND:.0%} of it")
 
 
 def fact_real_limits(res: ClosedLoopResult) -> ClaimCheck:
     fl, ref = res.traces["fl_limits"], res.traces["open_v0"]
     rows = ", ".join(f"{label} {_mm(res.steady[n].rms)} ({_steady_ratio(res, n):.2f} × the open loop, saturated "
                      f"at {res.steady[n].saturation:.0%} of the steps, peak demand "
-                     f"{np.nanmax(np.abs(res.traces[n].demand[:, 1])):.3g} V; over the first "
-                     f"{res.settings.cl_horizon:g} s, still a transient: {_mm(res.steady[n].rms_first)})"
+                     f"{np.nanmax(np.abs(res.traces[n].demand[:, 1])):.3g} V, settled {res.steady[n].settled_after:.1f} s "
+                     f"after switch-on; RMS over the first {res.settings.cl_horizon:g} s, which hold the open-loop "
+                     f"second and the transient: {_mm(res.steady[n].rms_first)})"
                      for n, label in STEADY_LABELS.items())
     ok = not fl.terminated and all(_steady_ratio(res, n) < 0.5 for n in STEADY_LABELS)
     return ClaimCheck(

@@ -256,13 +256,13 @@ def fig06(res: ConstantSpeedResult, out: Path) -> str:
     _plot_curve(a2, c, color="tab:blue")
     _amp_axes(a2)
     ref = res.curves[f"r={TABLE_R:g}"]
-    for curve, band, ax in ((ref, HALF_BAND, a2), (c, (0.8, 1.2), a1), (c, (0.8, 1.2), a2)):
+    for curve, band, ax in ((ref, HALF_BAND, a2), (ref, THIRD_BAND, a2), (c, (0.8, 1.2), a1), (c, (0.8, 1.2), a2)):
         Om, amp = curve.peak(band)
         if curve.is_local_peak(band):
             ax.annotate(f"Ω = {Om:.3f}\n{1e3 * amp:.3g} mm", (Om, 1e3 * amp), fontsize=8,
                         xytext=(8, -4), textcoords="offset points")
     a1.set_title(f"(a) {c.label}, m_s = {c.params.m_s:g} kg (linear)", fontsize=10)
-    a2.set_title("(b) same, logarithmic: resonances at Ω ≈ 1 and ≈ 1/2", fontsize=10)
+    a2.set_title("(b) same, logarithmic: resonances at Ω ≈ 1, 1/2 and 1/3", fontsize=10)
     a2.plot(ref.Omega, 1e3 * np.where(ref.diverged, np.nan, ref.amplitude), color="tab:red", lw=0.8,
             label=f"{ref.label} (Table 1)")
     a2.legend(fontsize=8)

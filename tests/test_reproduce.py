@@ -356,7 +356,7 @@ def test_closed_loop_runs_through_the_protocol_rollout(monkeypatch):
 def _steady(rms_mm, before_mm=None):
     rms = 1e-3 * rms_mm
     return closed_loop.SteadyState(rms=rms, rms_before=1e-3 * (before_mm or rms_mm), peak=2 * rms, rms_first=rms,
-                                   periods=5, horizon=48.0, saturation=0.8)
+                                   settled_after=1.0, periods=5, horizon=48.0, saturation=0.8)
 
 
 def test_near_optimum_row_compares_steady_rms_with_the_periodic_optimum():
@@ -378,6 +378,9 @@ def test_steady_state_is_measured_over_whole_crank_periods():
     assert abs(n * tr.dt - QUICK.cl_steady_periods * period) <= tr.dt / 2
     assert st.rms == pytest.approx(math.sqrt(np.mean(tr.w_mid[-n:] ** 2)), rel=1e-12)
     assert st.change < 1e-2 and st.saturation == 0.0
+    t_end, per_period = closed_loop.period_rms(tr, period)
+    assert np.all(np.diff(t_end) == pytest.approx(period, abs=tr.dt))
+    assert st.settled_after == 0.0 and np.all(np.abs(per_period / st.rms - 1) <= closed_loop.SETTLE_BAND)
     assert tr.t[-1] == pytest.approx(closed_loop.steady_horizon(QUICK), abs=tr.dt)
     short = closed_loop.rollout("open_steady", QUICK, seed=0, horizon=1.5 * period)
     with pytest.raises(ValueError, match="tr:"):
