@@ -8,13 +8,22 @@ name           controller                                                tasks
 ``smc-eq``     sliding mode, equivalent control (Filippov, paper)        constant speed
 ``smc-bl``     sliding mode, boundary layer sat(s/phi)                   constant speed
 ``pi-dvf``     PI crank speed + direct modal velocity feedback           both
-``open-loop``  constant torque, zero voltage (the floor)                 both
+``open-loop``  constant torque, zero voltage                             both
+``mpc``        model-predictive control, OSQP (the ``mpc`` extra)        both
+``optimum``    oracle: the episode's exact optimum under the limits      constant speed
 =============  ========================================================  ==================
 
+``optimum`` is an oracle (:mod:`baselines.optimum`): it reads the true state of the episode
+through ``bind_episode(env)``, which the evaluation protocol calls after each reset, and is
+listed by :func:`applicable` only with ``oracles=True``. ``mpc`` is registered when
+``baselines/mpc.py`` imports; it needs OSQP at construction.
+
 >>> import baselines
->>> baselines.applicable("SliderCrankConstantSpeed-v0")
+>>> [n for n in baselines.applicable("SliderCrankConstantSpeed-v0") if n != "mpc"]
 ['fl', 'smc-sign', 'smc-eq', 'smc-bl', 'pi-dvf', 'open-loop']
->>> baselines.applicable("SliderCrank-v0")
+>>> baselines.applicable("SliderCrankConstantSpeed-v0", oracles=True)[-1]
+'optimum'
+>>> [n for n in baselines.applicable("SliderCrank-v0", oracles=True) if n != "mpc"]
 ['fl', 'pi-dvf', 'open-loop']
 """
 
@@ -25,8 +34,14 @@ from typing import Any
 
 from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization
+from .optimum import Optimum
 from .practitioner import OpenLoop, PIModalVelocityFeedback
 from .sliding_mode import SlidingMode
+
+try:
+    from .mpc import MPC
+except ModuleNotFoundError:  # baselines/mpc.py not there yet: everything else still works
+    MPC = None
 
 BASELINES: dict[str, tuple[type[Controller], dict[str, Any]]] = {
     "fl": (FeedbackLinearization, {}),
@@ -36,6 +51,12 @@ BASELINES: dict[str, tuple[type[Controller], dict[str, Any]]] = {
     "pi-dvf": (PIModalVelocityFeedback, {}),
     "open-loop": (OpenLoop, {}),
 }
+if MPC is not None:
+    BASELINES["mpc"] = (MPC, {})
+BASELINES["optimum"] = (Optimum, {})
+
+#: Policies that read the true episode through ``bind_episode`` rather than observations alone.
+ORACLES = ("optimum",)
 
 
 def make(name: str, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any) -> Controller:
@@ -48,15 +69,23 @@ def make(name: str, env, env_kwargs: Mapping[str, Any] | None = None, **options:
     return cls(env, env_kwargs, **{**defaults, **options})
 
 
-def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> list[str]:
-    """Names of the baselines that run on this env (in registry order)."""
+def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, oracles: bool = False) -> list[str]:
+    """Names of the baselines that run on this env (in registry order): the controllers
+    that act on the full-state observation, plus with ``oracles`` the :data:`ORACLES`
+    whose problem applies there (``Optimum.applies``)."""
     from slidercrank_env.envs import make_layout
 
-    layout = make_layout(env_id, **dict(env_kwargs or {}))
-    if layout.kind != "state":
-        return []
-    return [name for name, (cls, _kw) in BASELINES.items() if bool(layout.prescribed) in cls.supports]
+    kwargs = dict(env_kwargs or {})
+    layout = make_layout(env_id, **kwargs)
+    names = []
+    for name, (cls, _kw) in BASELINES.items():
+        if name in ORACLES:
+            if oracles and cls.applies(env_id, kwargs):
+                names.append(name)
+        elif layout.kind == "state" and bool(layout.prescribed) in cls.supports:
+            names.append(name)
+    return names
 
 
-__all__ = ["BASELINES", "make", "applicable", "Controller", "EnvInfo", "describe_env", "FeedbackLinearization",
-           "SlidingMode", "PIModalVelocityFeedback", "OpenLoop"]
+__all__ = ["BASELINES", "ORACLES", "make", "applicable", "Controller", "EnvInfo", "describe_env",
+           "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback", "OpenLoop", "Optimum", "MPC"]

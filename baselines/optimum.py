@@ -222,12 +222,17 @@ class Optimum:
 
     @classmethod
     def applies(cls, env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> bool:
-        """Whether the optimum's problem is the convex one on this task."""
+        """Whether the optimum is a floor worth listing on this task: the convex problem
+        with the real actuator limits. With ideal actuators the box (±1000 limits) admits
+        deadbeat voltages of tens of kV that hold w(l/2) at zero at every sample from the
+        first step, so the floor is 0 and a gap to it undefined: it still runs there
+        (``baselines.make``), but is not listed."""
         try:
-            check_convex(env_id, env_config(env_id, **dict(env_kwargs or {})))
+            cfg = env_config(env_id, **dict(env_kwargs or {}))
+            check_convex(env_id, cfg)
         except ValueError:
             return False
-        return True
+        return not cfg["ideal_actuators"]
 
     def bind_episode(self, env) -> None:
         """Give the oracle the env of the episode that was just reset (its true state)."""

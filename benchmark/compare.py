@@ -1,10 +1,17 @@
 """``slidercrank compare``: several policies on the same seeds, one table, a few figures.
 
 Policies are specs as for ``slidercrank evaluate`` (baseline names or trained agents,
-``PATH.zip`` or an agent folder). Default: every baseline applicable to each env, plus
-every agent shipped under ``agents/trained/*/`` (each evaluated only on the env id and
-actuator setting recorded in its ``meta.json``). Each env is run with the real actuator
-limits, the paper's ideal actuators, or both (``--actuators``).
+``PATH.zip`` or an agent folder). Default: every baseline applicable to each env (the
+``mpc`` controller and, on the constant-speed task with the real limits, the ``optimum``
+oracle included), plus every agent shipped under ``agents/trained/*/`` (each evaluated
+only on the env id and actuator setting recorded in its ``meta.json``). Each env is run
+with the real actuator limits, the paper's ideal actuators, or both (``--actuators``).
+
+The ``optimum`` is the floor row of its table: every row that ran the same episodes gets
+the optimality gap ``gap_pct`` (% above the optimum's RMS w(l/2), per episode, then
+averaged); every row gets the decision cost ``decision_us`` (mean wall time of a
+``predict`` call). Rows are sorted by RMS deflection within each table. A baseline whose
+optional solver is missing (``mpc`` without OSQP) is left out with a notice.
 
 Writes under ``--out``: ``comparison.md`` (command + markdown table), ``comparison.csv``
 (means and CI half-widths), ``episodes.csv``, ``comparison.json``, ``comparison_bars.png``
@@ -54,7 +61,7 @@ def plan(policies: list[str] | None, envs: list[str], actuators: list[str], comm
     for env_id in envs:
         for act in actuators:
             kwargs = {**common_kwargs, "ideal_actuators": act == "ideal"}
-            names = baselines.applicable(env_id, kwargs)
+            names = baselines.applicable(env_id, kwargs, oracles=True)
             for spec in specs:
                 if is_agent_spec(spec):
                     meta = _agent_meta(spec)
@@ -106,14 +113,36 @@ def _run(args: argparse.Namespace) -> int:
         bar = tqdm(total=len(jobs), desc="compare", unit="policy")
     evaluations = []
     for spec, env_id, kwargs in jobs:
-        policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs)
+        try:
+            policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs)
+        except ImportError as err:
+            print(f"slidercrank compare: {spec} left out: {err}", file=sys.stderr)
+            continue
+        finally:
+            if bar is not None:
+                bar.update(1)
         evaluations.append(E.evaluate(policy, env_id, kwargs, seeds=seeds, name=name, progress=progress))
-        if bar is not None:
-            bar.update(1)
     if bar is not None:
         bar.close()
-    _write(evaluations, args.out, seeds)
+    E.add_optimality_gaps(evaluations)
+    _write(by_table(evaluations), args.out, seeds)
     return 0
+
+
+def by_table(evaluations: list) -> list:
+    """The evaluations grouped by (env, actuators) in their first-seen order, sorted by mean
+    RMS w(l/2) within each group (NaN last)."""
+    import math
+
+    groups: dict[tuple[str, bool], list] = {}
+    for ev in evaluations:
+        groups.setdefault((short_id(ev.env_id), ev.ideal), []).append(ev)
+
+    def rms(ev):
+        value = ev.summary()["rms_w_mm"]["mean"]
+        return value if math.isfinite(value) else math.inf
+
+    return [ev for evs in groups.values() for ev in sorted(evs, key=rms)]
 
 
 def _write(evaluations, out: Path, seeds: list[int]) -> None:
@@ -123,11 +152,13 @@ def _write(evaluations, out: Path, seeds: list[int]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     table = R.markdown_table(evaluations)
+    headline = R.headline_tables(evaluations)
     print(f"\n{len(seeds)} episodes per row, seeds {seeds[0]}..{seeds[-1]}; mean ± 95 % CI\n")
-    print(R.text_table(evaluations))
+    print(R.text_table(evaluations, R.HEADLINE_METRICS))
     (out / "comparison.md").write_text(
         f"# Comparison\n\nCommand: `{command}`\n\n{len(seeds)} episodes per row (seeds {seeds[0]}..{seeds[-1]}), "
-        f"mean ± 95 % confidence half-width (t-distribution).\n\n{table}\n")
+        f"mean ± 95 % confidence half-width (t-distribution). {R.GAP_NOTE}\n\n{headline}\n\n"
+        f"## All metrics\n\n{table}\n")
     R.write_csv(evaluations, out / "comparison.csv")
     R.write_csv(evaluations, out / "episodes.csv", per_episode=True)
     R.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})

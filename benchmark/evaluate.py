@@ -21,6 +21,8 @@ from pathlib import Path
 from slidercrank_env.envs.config import TASK_IDS, task_id
 
 ENV_IDS = TASK_IDS
+#: Keyword arguments of ``gym.make`` itself (wrappers), not of the task.
+GYM_MAKE_KWARGS = ("max_episode_steps", "autoreset", "apply_api_compatibility", "disable_env_checker")
 short_id = task_id
 
 
@@ -31,8 +33,8 @@ def is_agent_spec(spec: str) -> bool:
 
 
 def default_env(spec: str) -> str:
-    """The task a baseline was designed for (SMC: constant speed), else SliderCrank-v0."""
-    return "SliderCrankConstantSpeed-v0" if spec.startswith("smc") else "SliderCrank-v0"
+    """The task a baseline was designed for (SMC and the optimum: constant speed), else SliderCrank-v0."""
+    return "SliderCrankConstantSpeed-v0" if spec.startswith("smc") or spec == "optimum" else "SliderCrank-v0"
 
 
 def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = None,
@@ -87,7 +89,8 @@ def add_protocol_args(parser: argparse.ArgumentParser) -> None:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True,
-                        help="fl | smc-sign | smc-eq | smc-bl | pi-dvf | open-loop | PATH.zip (trained agent)")
+                        help="fl | smc-sign | smc-eq | smc-bl | pi-dvf | open-loop | mpc | optimum | "
+                             "PATH.zip (trained agent)")
     parser.add_argument("--env", default=None, metavar="ID",
                         help="env id (default: the constant-speed task for smc-*, SliderCrank-v0 otherwise, "
                              "the agent's own env for a .zip)")
@@ -97,6 +100,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help='baseline constructor options, e.g. \'{"k1_q": 50, "nominal_params": {"EI": 0.25}}\'')
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default results/evaluate/POLICY_ENV_ACTUATORS)")
+    parser.add_argument("--no-gap", action="store_true",
+                        help="skip the optimality gap (by default, where the optimum applies, it is run on the "
+                             "same seeds too and gap_pct filled in)")
     add_protocol_args(parser)
 
 
@@ -121,6 +127,8 @@ def _run(args: argparse.Namespace) -> int:
                                                    _json_arg(args.options, "--options"))
     seeds = E.default_seeds(args.episodes, args.seed_start)
     ev = E.evaluate(policy, env_id, env_kwargs, seeds=seeds, name=name, progress=not args.no_progress)
+    if not args.no_gap:
+        _add_gap(ev, env_id, env_kwargs, seeds, not args.no_progress)
     act = "ideal" if ev.ideal else "real"
     out = args.out or Path("results") / "evaluate" / f"{Path(name).stem}_{short_id(env_id)}_{act}"
     out.mkdir(parents=True, exist_ok=True)
@@ -137,6 +145,21 @@ def _run(args: argparse.Namespace) -> int:
     print(f"\nwrote {out}/: summary.csv episodes.csv evaluation.json trajectories.npz "
           f"time_histories.png phase_plane.png")
     return 0
+
+
+def _add_gap(ev, env_id: str, env_kwargs: dict, seeds: list[int], progress: bool) -> None:
+    """Fill in ev's optimality gap from the optimum on the same episodes, where it applies."""
+    import baselines
+    from slidercrank_env import evaluation as E
+
+    task_kwargs = {k: v for k, v in env_kwargs.items() if k not in GYM_MAKE_KWARGS}
+    if ev.name == "optimum" or "optimum" not in baselines.applicable(env_id, task_kwargs, oracles=True):
+        if ev.name == "optimum":
+            E.add_optimality_gaps([ev])
+        return
+    floor = E.evaluate(baselines.make("optimum", env_id, env_kwargs), env_id, env_kwargs, seeds=seeds,
+                       name="optimum", progress=progress)
+    E.add_optimality_gaps([ev, floor])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -51,6 +51,33 @@ def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = t
     return "\n".join(lines)
 
 
+#: The columns of the per-task tables (names of :data:`~slidercrank_env.evaluation.METRICS`).
+HEADLINE_METRICS = ("rms_w_mm", "gap_pct", "peak_w_mm", "speed_err_pct", "saturation", "chattering", "return",
+                    "failed", "decision_us")
+
+GAP_NOTE = ("gap_pct: % above the `optimum` oracle's RMS w(l/2) on the same episodes (the exact floor under the "
+            "real voltage limit, constant-speed task only; n/a where it does not apply); decision_us: mean wall "
+            "time of one predict call (the oracle's includes its planning).")
+
+
+def headline_tables(evaluations: Sequence[Evaluation], metrics: Sequence[str] = HEADLINE_METRICS) -> str:
+    """One markdown table per (env, actuators), in order of appearance: policy and the
+    ``metrics`` (mean ± 95 % CI)."""
+    groups: dict[tuple[str, str], list[Evaluation]] = {}
+    for ev in evaluations:
+        groups.setdefault((task_id(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
+    parts = []
+    for (env, act), evs in groups.items():
+        head = ["policy"] + [f"{METRICS[k][1]} [{METRICS[k][0]}]" for k in metrics]
+        lines = [f"**{env}, {act} actuators** ({len(evs[0].seeds)} episodes)", "",
+                 "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for row in summary_rows(evs, metrics):
+            cells = [row["policy"]] + [_fmt(row[k], row[f"{k}_ci95"]) for k in metrics]
+            lines.append("| " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
 def text_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = tuple(METRICS)) -> str:
     """Fixed-width table for the terminal."""
     head = ["policy", "env", "act"] + list(metrics)

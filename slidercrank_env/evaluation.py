@@ -10,7 +10,14 @@ Protocol. One single (non-vector) environment, made once with ``gym.make(env_id,
 seed list ``1000, 1001, ...`` (:func:`default_seeds`), so every policy sees the same
 initial conditions and per-episode randomization. The policy gets single observations,
 its state carried between steps and ``episode_start=[True]`` on the first step. Every
-step's ``info`` is recorded (:class:`Trajectory`, SI units).
+step's ``info`` is recorded (:class:`Trajectory`, SI units). The action goes to the env as
+float32 (what SB3 policies return), or as float64 where the policy returns float64.
+
+Oracle hook. A policy with a ``bind_episode(env)`` method is handed the env it is about
+to step (as made by ``gym.make``: ``env.unwrapped`` holds the true state and the episode's
+parameters) right after every reset, before its first ``predict``: that is how the
+``optimum`` oracle (:mod:`baselines.optimum`) reads the episode it plans. Other policies
+see only observations.
 
 Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
 
@@ -36,6 +43,12 @@ Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
   bang-bang from limit to limit at every step.
 * ``return``: the episode return; ``failed``: 1 if the episode terminated (failure or
   divergence) before its time limit.
+* ``decision_us``: the cost of a decision, the mean wall time of the policy's ``predict``
+  calls over the episode (``time.perf_counter`` around each call) [microseconds]; an
+  oracle's planning, done in its first call, counts.
+* ``gap_pct``: the optimality gap, 100 (rms_w / rms_w of the ``optimum`` on the same
+  episode - 1) [%]. It needs the optimum's evaluation of the same seeds:
+  :func:`add_optimality_gaps` fills it in; NaN until then (and where no optimum applies).
 
 Aggregates: mean and the half-width of the 95 % confidence interval of the mean from the
 t-distribution with n - 1 degrees of freedom (NaN for a single episode).
@@ -44,6 +57,7 @@ t-distribution with n - 1 degrees of freedom (NaN for a single episode).
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,7 +78,14 @@ METRICS: dict[str, tuple[str, str]] = {
     "chattering": ("1", "mean |du| per step / limit"),
     "return": ("1", "episode return"),
     "failed": ("1", "terminated early (failure/divergence)"),
+    "decision_us": ("us", "mean wall time per decision (predict call)"),
+    "gap_pct": ("%", "RMS w above the optimum's, same episodes"),
 }
+
+#: The config entries that decide an episode's dynamics: two evaluations whose configs agree on
+#: them, on the same seeds, run the same episodes (the optimum's floor holds for both).
+DYNAMICS_KEYS = ("params", "omega_ref", "omega_ref_range", "ideal_actuators", "randomize", "action_delay",
+                 "start", "initial_deflection", "dt")
 
 
 def default_seeds(n_episodes: int, start: int = DEFAULT_SEED_START) -> list[int]:
@@ -98,6 +119,7 @@ class Trajectory:
     omega_ref: np.ndarray
     terminated: bool
     truncated: bool
+    decision_seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def length(self) -> int:
@@ -200,21 +222,31 @@ def evaluate(policy, env_id: str, env_kwargs: Mapping[str, Any] | None = None, *
 def rollout(policy, env, seed: int, deterministic: bool = True) -> Trajectory:
     """One episode from ``env.reset(seed=seed)`` until terminated or truncated."""
     obs, _info = env.reset(seed=int(seed))
+    bind = getattr(policy, "bind_episode", None)
+    if callable(bind):
+        bind(env)
     state, start = None, np.ones(1, dtype=bool)
     rows: list[dict] = []
     rewards: list[float] = []
     actions: list[np.ndarray] = []
+    seconds: list[float] = []
     shape = env.action_space.shape
     terminated = truncated = False
+    clock = time.perf_counter
     while not (terminated or truncated):
+        t0 = clock()
         action, state = policy.predict(obs, state=state, episode_start=start, deterministic=deterministic)
-        action = np.asarray(action, dtype=np.float32).reshape(shape)
+        seconds.append(clock() - t0)
+        action = np.asarray(action)
+        action = (action if action.dtype == np.float64 else action.astype(np.float32)).reshape(shape)
         obs, reward, terminated, truncated, info = env.step(action)
         start = np.zeros(1, dtype=bool)
         rows.append(info)
         rewards.append(float(reward))
         actions.append(action)
-    return _trajectory(seed, rows, rewards, actions, bool(terminated), bool(truncated))
+    tr = _trajectory(seed, rows, rewards, actions, bool(terminated), bool(truncated))
+    tr.decision_seconds = np.asarray(seconds)
+    return tr
 
 
 def _trajectory(seed, rows, rewards, actions, terminated, truncated) -> Trajectory:
@@ -296,7 +328,33 @@ def episode_metrics(tr: Trajectory, scale: MetricScale) -> dict[str, float]:
         "chattering": chatter,
         "return": float(np.sum(tr.reward)),
         "failed": float(tr.terminated),
+        "decision_us": float(1e6 * np.mean(tr.decision_seconds)) if tr.decision_seconds.size else math.nan,
+        "gap_pct": math.nan,
     }
+
+
+def same_episodes(a: Evaluation, b: Evaluation) -> bool:
+    """Whether two evaluations ran the same episodes: same task, seeds, time limit and
+    dynamics config (:data:`DYNAMICS_KEYS`)."""
+    from slidercrank_env.envs.config import task_id
+
+    return (task_id(a.env_id) == task_id(b.env_id) and list(a.seeds) == list(b.seeds)
+            and a.env_kwargs.get("max_episode_steps") == b.env_kwargs.get("max_episode_steps")
+            and all(a.config.get(k) == b.config.get(k) for k in DYNAMICS_KEYS))
+
+
+def add_optimality_gaps(evaluations: Sequence[Evaluation], optimum_name: str = "optimum") -> None:
+    """Fill in ``gap_pct`` of every evaluation that ran the same episodes as an evaluation
+    named ``optimum_name`` (:func:`same_episodes`): per episode, 100 (rms / rms_optimum - 1).
+    The optimum's own rows get 0; the others keep NaN."""
+    floors = [ev for ev in evaluations if ev.name == optimum_name]
+    for ev in evaluations:
+        floor = next((f for f in floors if same_episodes(ev, f)), None)
+        if floor is None:
+            continue
+        for m, fm in zip(ev.metrics, floor.metrics):
+            best = fm["rms_w_mm"]
+            m["gap_pct"] = 100.0 * (m["rms_w_mm"] / best - 1.0) if best > 0 else math.nan
 
 
 def _jsonable(obj):

@@ -70,7 +70,8 @@ def test_rollouts_are_seeded_and_metrics_match_the_trajectory():
     for ta, tb in zip(a.trajectories, b.trajectories):
         np.testing.assert_array_equal(ta.w_mid, tb.w_mid)
     assert not np.array_equal(a.trajectories[0].w_mid, c.trajectories[0].w_mid)
-    assert a.metrics == b.metrics
+    untimed = [[{k: v for k, v in m.items() if k not in ("decision_us", "gap_pct")} for m in ev.metrics] for ev in (a, b)]
+    assert untimed[0] == untimed[1]  # everything but the wall time (and the gap, NaN without an optimum)
     tr, m = a.trajectories[0], a.metrics[0]
     assert tr.length == 60 and tr.truncated and not tr.terminated
     np.testing.assert_allclose(np.diff(tr.t), 0.01)
@@ -167,7 +168,7 @@ def test_cli_evaluate_and_compare(tmp_path, capsys):
     assert compare.main(["--policies", "open-loop", "pi-dvf", "--envs", CS, "--actuators", "real",
                          "--episodes", "1", "--out", str(out2), "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out2 / "comparison.csv")))
-    assert [r["policy"] for r in rows] == ["open-loop", "pi-dvf"]
+    assert [r["policy"] for r in rows] == ["pi-dvf", "open-loop"]  # sorted by RMS w(l/2)
     assert "| pi-dvf |" in (out2 / "comparison.md").read_text()
     assert (out2 / "comparison_bars.png").is_file()
     assert (out2 / f"time_histories_{CS}_real.png").is_file()
@@ -196,7 +197,9 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
     assert compare.main(["--policies", "open-loop", str(folder / "model.zip"), "--envs", CS, "--actuators", "real",
                          "--episodes", "1", "--out", str(out), "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out / "comparison.csv")))
-    assert [(r["policy"], r["env"]) for r in rows] == [("open-loop", CS), ("ppo-cs", CS)]
+    assert sorted((r["policy"], r["env"]) for r in rows) == [("open-loop", CS), ("ppo-cs", CS)]
+    assert all(r["gap_pct"] == "nan" for r in rows)  # no optimum among the policies
+    assert all(float(r["decision_us"]) > 0 for r in rows)
     assert evaluate.main(["--policy", str(folder), "--episodes", "1", "--out", str(tmp_path / "ev"),
                           "--no-progress"]) == 0
     assert json.loads((tmp_path / "ev" / "evaluation.json").read_text())["evaluations"][0]["env_id"] == CS
@@ -208,8 +211,11 @@ def test_default_compare_plan_covers_every_applicable_baseline():
 
     jobs = compare.plan(None, [V0, CS], ["real", "ideal"], {})
     baseline_jobs = [(s, e, kw["ideal_actuators"]) for s, e, kw in jobs if kw is not None]
-    expected = [(n, e, ideal) for e in (V0, CS) for ideal in (False, True) for n in baselines.applicable(e)]
+    expected = [(n, e, ideal) for e in (V0, CS) for ideal in (False, True)
+                for n in baselines.applicable(e, {"ideal_actuators": ideal}, oracles=True)]
     assert sorted(baseline_jobs) == sorted(expected)
+    assert ("optimum", CS, False) in baseline_jobs  # the floor row: constant speed, real limits only
+    assert not any(s == "optimum" and (e == V0 or ideal) for s, e, ideal in baseline_jobs)
 
 
 def test_imports_stay_light():
@@ -218,3 +224,73 @@ def test_imports_stay_light():
             "print(heavy); sys.exit(bool(heavy))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+class Recorder(Constant):
+    """A constant policy that records the env it is bound to and takes a known time per call."""
+
+    def __init__(self, action, pause=0.0):
+        super().__init__(action)
+        self.bound, self.pause = [], pause
+
+    def bind_episode(self, env):
+        self.bound.append((env.unwrapped.state.copy(), env.unwrapped.config["omega_ref"]))
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        import time
+
+        time.sleep(self.pause)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+def test_bind_hook_and_decision_cost():
+    pol = Recorder(np.array([0.25], dtype=np.float64), pause=0.002)
+    ev = E.evaluate(pol, CS, SHORT, seeds=[5, 6])
+    assert len(pol.bound) == 2  # once per episode, right after the reset
+    env = gym.make(CS)
+    env.reset(seed=6)
+    np.testing.assert_array_equal(pol.bound[1][0], env.unwrapped.state)
+    assert all(m["decision_us"] >= 2000.0 for m in ev.metrics)  # each call sleeps 2 ms
+    assert ev.trajectories[0].decision_seconds.shape == (60,)
+    assert ev.trajectories[0].action.dtype == np.float64 and ev.trajectories[0].voltage[0] == 250.0
+    fast = E.evaluate(Constant([0.25]), CS, SHORT, seeds=[5])
+    assert 0 < fast.metrics[0]["decision_us"] < 2000.0
+    assert set(ev.summary()) == set(E.METRICS) and {"decision_us", "gap_pct"} <= set(E.METRICS)
+
+
+def test_optimality_gap_per_episode():
+    floor = E.evaluate(Constant([0.0]), CS, SHORT, seeds=[1, 2], name="optimum")
+    other = E.evaluate(Constant([0.3]), CS, SHORT, seeds=[1, 2], name="push")
+    elsewhere = E.evaluate(Constant([0.3]), CS, {**SHORT, "omega_ref": 0.3}, seeds=[1, 2], name="slow")
+    shorter = E.evaluate(Constant([0.3]), CS, {"max_episode_steps": 30}, seeds=[1, 2], name="short")
+    assert all(math.isnan(m["gap_pct"]) for m in other.metrics)
+    E.add_optimality_gaps([floor, other, elsewhere, shorter])
+    for m, f in zip(other.metrics, floor.metrics):
+        assert m["gap_pct"] == pytest.approx(100 * (m["rms_w_mm"] / f["rms_w_mm"] - 1), rel=1e-12)
+    assert [m["gap_pct"] for m in floor.metrics] == [0.0, 0.0]
+    assert all(math.isnan(m["gap_pct"]) for m in elsewhere.metrics + shorter.metrics)  # other episodes
+    assert other.summary()["gap_pct"]["mean"] == pytest.approx(np.mean([m["gap_pct"] for m in other.metrics]))
+    tables = R.headline_tables([floor, other])
+    assert f"**{CS}, real actuators**" in tables and "| push |" in tables and METRICS_GAP_HEADER in tables
+
+
+METRICS_GAP_HEADER = f"{E.METRICS['gap_pct'][1]} [%]"
+
+
+def test_compare_shows_the_optimum_floor_and_the_gap(tmp_path):
+    from benchmark import compare
+
+    out = tmp_path / "cmp"
+    assert compare.main(["--policies", "open-loop", "optimum", "--envs", CS, "--actuators", "real",
+                         "--episodes", "2", "--out", str(out), "--no-progress"]) == 0
+    rows = {r["policy"]: r for r in csv.DictReader(open(out / "comparison.csv"))}
+    assert list(rows) == ["optimum", "open-loop"]  # the floor first
+    assert float(rows["optimum"]["gap_pct"]) == 0.0
+    assert float(rows["open-loop"]["gap_pct"]) > 30.0
+    per = list(csv.DictReader(open(out / "episodes.csv")))
+    opt = {r["seed"]: float(r["rms_w_mm"]) for r in per if r["policy"] == "optimum"}
+    for r in per:
+        if r["policy"] == "open-loop":
+            assert float(r["gap_pct"]) == pytest.approx(100 * (float(r["rms_w_mm"]) / opt[r["seed"]] - 1), rel=1e-9)
+    text = (out / "comparison.md").read_text()
+    assert "| optimum |" in text and METRICS_GAP_HEADER in text and "decision" in text
