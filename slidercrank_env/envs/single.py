@@ -49,7 +49,8 @@ def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None
 
 
 class _SliderCrankBase(CoreAttributes, gym.Env):
-    """Shared implementation; the subclasses' docstrings are the specifications."""
+    """Shared implementation; the subclasses' docstrings are the specifications. They name
+    ``gym.Env`` among their direct bases again: skrl's ``wrap_env`` detects Gymnasium by those."""
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 100}
     _task: str = V0
@@ -127,7 +128,8 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             raise RuntimeError("call reset() before step()")
         # the hot path: one compiled call, a bytes snapshot of the outputs, a lazy info (envs/info.py)
         a = action
-        if type(a) is np.ndarray and a.dtype is _F32 and a.shape == self._action_shape:
+        # "==" too: an unpickled float32 (an action from another process) is not the _F32 object
+        if type(a) is np.ndarray and (a.dtype is _F32 or a.dtype == _F32) and a.shape == self._action_shape:
             kernel = self._step_f32
         else:
             if type(a) is not np.ndarray or a.shape != self._action_shape or a.dtype not in _FLOATS:
@@ -182,7 +184,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             self._viewer = None
 
 
-class SliderCrankEnv(_SliderCrankBase):
+class SliderCrankEnv(_SliderCrankBase, gym.Env):
     r"""
     ## Description
 
@@ -359,7 +361,7 @@ class SliderCrankEnv(_SliderCrankBase):
     _task = V0
 
 
-class SliderCrankConstantSpeedEnv(_SliderCrankBase):
+class SliderCrankConstantSpeedEnv(_SliderCrankBase, gym.Env):
     r"""
     ## Description
 

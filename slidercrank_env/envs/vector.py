@@ -40,7 +40,8 @@ _LAZY_KEYS = frozenset(INFO_KEYS + tuple("_" + k for k in INFO_KEYS))
 
 
 class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
-    """Shared implementation of the vector envs; see the subclasses."""
+    """Shared implementation of the vector envs; see the subclasses. They name ``VectorEnv``
+    among their direct bases again: skrl's ``wrap_env`` detects Gymnasium by those."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100, "autoreset_mode": AutoresetMode.NEXT_STEP}
     _task: str = V0
@@ -154,7 +155,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         return tuple(frame_of_core(self._core, b) for b in range(self.num_envs))
 
 
-class SliderCrankVectorEnv(_SliderCrankVectorBase):
+class SliderCrankVectorEnv(_SliderCrankVectorBase, VectorEnv):
     """
     ## Description
 
@@ -207,7 +208,7 @@ class SliderCrankVectorEnv(_SliderCrankVectorBase):
     _task = V0
 
 
-class SliderCrankConstantSpeedVectorEnv(_SliderCrankVectorBase):
+class SliderCrankConstantSpeedVectorEnv(_SliderCrankVectorBase, VectorEnv):
     """
     ## Description
 
