@@ -14,10 +14,12 @@ the best steady-state RMS against the crank speed.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -200,10 +202,14 @@ class Optimum:
     in q). Supported, because the dynamics stay affine: gravity, any ``n_modes``,
     ``randomize`` (read per episode), ``omega_ref_range``, ``action_delay`` (the first
     ``delay`` voltages are zero, the last ``delay`` actions act after the episode and are 0),
-    ideal actuators (the box ±1000 limits: a bounded, nearly unconstrained problem), and any
-    ``observation`` or ``obs_noise``: the oracle reads the true state, and noise on what a
-    controller observes does not change which voltage sequences it can apply, so the
+    ideal actuators (the box ±1000 limits, where the floor is 0: see :meth:`applies`), and
+    any ``observation`` or ``obs_noise``: the oracle reads the true state, and noise on what
+    a controller observes does not change which voltage sequences it can apply, so the
     optimum stays the floor of every controller on those episodes.
+
+    The floor is that of the protocol's metric, w(l/2) sampled after each control step;
+    between the samples the rod is not constrained (the optimal plans are mostly bang-bang,
+    their deflection sampled finer has about the same RMS).
     """
 
     name = "optimum"
@@ -318,15 +324,24 @@ def periodic_optimum(omega_ratio: float, env_kwargs: Mapping[str, Any] | None = 
                                                                              "randomize")}
     cfg = env_config(CONSTANT_SPEED, **kwargs, omega_ref=omega_ratio)
     check_convex(CONSTANT_SPEED, cfg)
-    if isinstance(max_periods, bool) or not isinstance(max_periods, int) or max_periods < 1:
-        raise ValueError(f"max_periods must be a positive integer, got {max_periods!r}")
-    params = nominal_params(cfg)
-    if voltage_bound is None:
-        bound = action_bound(cfg["ideal_actuators"]) * params.voltage_limit
-    else:
+    for name, value in (("max_periods", max_periods), ("max_steps", max_steps)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if voltage_bound is not None:
         bound = float(voltage_bound)
         if not (math.isfinite(bound) and bound >= 0):
             raise ValueError(f"voltage_bound must be a finite non-negative voltage in V, got {voltage_bound!r}")
+    key = json.dumps({k: cfg[k] for k in ("params", "omega_ref", "ideal_actuators", "dt")}, sort_keys=True)
+    return dict(_periodic_optimum(key, None if voltage_bound is None else bound, max_periods, max_steps))
+
+
+@lru_cache(maxsize=1024)
+def _periodic_optimum(key: str, voltage_bound: float | None, max_periods: int, max_steps: int) -> dict:
+    """:func:`periodic_optimum` of a validated, JSON-encoded config (cached: a frequency grid
+    asked twice is solved once)."""
+    cfg = json.loads(key)
+    params = nominal_params(cfg)
+    bound = action_bound(cfg["ideal_actuators"]) * params.voltage_limit if voltage_bound is None else float(voltage_bound)
     omega = cfg["omega_ref"] * params.omega_1
     period = 2 * math.pi / omega
     m, M = _cycle(period, cfg["dt"], max_periods, max_steps)

@@ -101,7 +101,8 @@ def default_seeds(n_episodes: int, start: int = DEFAULT_SEED_START) -> list[int]
 
 @dataclass
 class Trajectory:
-    """One episode, sampled after every control step (SI units, arrays over steps)."""
+    """One episode, sampled after every control step (SI units, arrays over steps);
+    ``decision_seconds`` holds the wall time of each ``predict`` call."""
 
     seed: int
     t: np.ndarray
@@ -129,7 +130,7 @@ class Trajectory:
         """Flat name -> array view (for ``np.savez``)."""
         out = {f"{prefix}{k}": np.asarray(getattr(self, k)) for k in
                ("t", "theta", "theta_dot", "q", "q_dot", "w_mid", "torque", "voltage", "action",
-                "reward", "saturated", "omega_ref")}
+                "reward", "saturated", "omega_ref", "decision_seconds")}
         out.update({f"{prefix}reward_{k}": v for k, v in self.reward_terms.items()})
         return out
 
