@@ -13,9 +13,10 @@ and the stage cost of step j = 0..T-1 is the environment's reward with its own w
 
 with ``e = (theta_dot - omega_ref) / omega_ref`` and ``a_{-1}`` the action applied last. The
 reward's tracking term is ``|e|``; the QP uses the quadratic ``track(e) = e^2 / (2 delta)``
-(``delta`` = :data:`TRACKING_BAND`), the inner part of the Huber function of ``|e|``, tangent
-to it at ``|e| = delta``: an exact ``|e|`` needs slack variables whose degenerate active set
-(the speed held exactly on the reference) costs OSQP thousands of iterations. The hard bounds
+(``delta`` = :data:`TRACKING_BAND`), the inner branch of the Huber function of ``|e|``, whose
+slope equals that of ``|e|`` at ``|e| = delta``: an exact ``|e|`` needs slack variables whose
+degenerate active set (the speed held exactly on the reference) makes OSQP's ADMM iterations
+converge far more slowly than the decision period allows. The hard bounds
 are ``|a_bar_j + da_j| <= bound``. Variables are scaled (states by ``state_scale``) so that OSQP
 sees entries of order one.
 
