@@ -55,8 +55,13 @@ def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = t
 HEADLINE_METRICS = ("rms_w_mm", "gap_pct", "peak_w_mm", "speed_err_pct", "saturation", "chattering", "return",
                     "failed", "decision_us")
 
-GAP_NOTE = ("gap_pct: % above the `optimum` oracle's RMS w(l/2) on the same episodes (the exact floor under the "
-            "real voltage limit, constant-speed task only; n/a where it does not apply); decision_us: mean wall "
+#: Short column labels of the per-task tables.
+LABELS = {"rms_w_mm": "RMS w(l/2) [mm]", "gap_pct": "gap to optimum [%]", "peak_w_mm": "peak w(l/2) [mm]",
+          "speed_err_pct": "speed error [%]", "saturation": "saturated", "chattering": "chattering",
+          "return": "return", "failed": "failed", "decision_us": "decision cost [us]"}
+
+GAP_NOTE = ("Gap to optimum (gap_pct): % above the `optimum` oracle's RMS w(l/2) on the same episodes (the exact floor under the "
+            "real voltage limit, constant-speed task only; n/a where it does not apply); decision cost (decision_us): mean wall "
             "time of one predict call (the oracle's includes its planning).")
 
 
@@ -68,7 +73,7 @@ def headline_tables(evaluations: Sequence[Evaluation], metrics: Sequence[str] = 
         groups.setdefault((task_id(ev.env_id), "ideal" if ev.ideal else "real"), []).append(ev)
     parts = []
     for (env, act), evs in groups.items():
-        head = ["policy"] + [f"{METRICS[k][1]} [{METRICS[k][0]}]" for k in metrics]
+        head = ["policy"] + [LABELS.get(k, f"{k} [{METRICS[k][0]}]") for k in metrics]
         lines = [f"**{env}, {act} actuators** ({len(evs[0].seeds)} episodes)", "",
                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for row in summary_rows(evs, metrics):

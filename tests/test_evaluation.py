@@ -274,7 +274,7 @@ def test_optimality_gap_per_episode():
     assert f"**{CS}, real actuators**" in tables and "| push |" in tables and METRICS_GAP_HEADER in tables
 
 
-METRICS_GAP_HEADER = f"{E.METRICS['gap_pct'][1]} [%]"
+METRICS_GAP_HEADER = R.LABELS["gap_pct"]
 
 
 def test_compare_shows_the_optimum_floor_and_the_gap(tmp_path):
