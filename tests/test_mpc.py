@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear, minimize
 
+import baselines
 import slidercrank_env  # noqa: F401
 from baselines._mpc_qp import TRACKING_BAND
 from baselines.linear_model import constant_speed_steps, episode_steps
@@ -190,8 +191,9 @@ def _failed(qp):
 
 def test_missing_osqp_raises_import_error_naming_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "osqp", None)
-    with pytest.raises(ImportError, match=r'pip install -e "\.\[mpc\]"'):
-        MPC(CS)
+    for env_id in (CS, V0):
+        with pytest.raises(ImportError, match=r'pip install -e "\.\[mpc\]"'):
+            baselines.make("mpc", env_id)
 
 
 def test_bad_options():
