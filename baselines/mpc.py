@@ -34,8 +34,9 @@ class MPC(Controller):
 
     The cost over the horizon is the environment's own reward with its weights (``weights``,
     default the env's ``reward_weights``): per step ``w_v (w(l/2)/w_scale)^2`` (the deflection
-    after the step), ``w_t |theta_dot - omega_ref| / omega_ref`` (``SliderCrank-v0`` only),
-    ``w_e mean a^2`` and ``w_r mean ((a - a_prev)/2)^2`` on the normalized actions, the
+    after the step), the speed tracking ``w_t |e|``, ``e = (theta_dot - omega_ref) / omega_ref``
+    (``SliderCrank-v0`` only; the QP uses its smooth stand-in ``w_t e^2 / (2 delta)``, see
+    :mod:`baselines._mpc_qp`), ``w_e mean a^2`` and ``w_r mean ((a - a_prev)/2)^2`` on the normalized actions, the
     first ``a_prev`` being the previous action read from the observation. The actions are
     bounded by the env's action box (``|V| <= voltage_limit``, ``|tau| <= torque_limit``
     with the real actuators). The model is the project's compiled step for the nominal
@@ -52,21 +53,27 @@ class MPC(Controller):
       (crank and rod) is linearized along the previous plan shifted by one step, in one
       batched central-difference call per decision
       (:func:`baselines.linear_model.linearize_full_steps`); one QP per decision, in
-      multiple-shooting form (the plan's defects enter as constants). The absolute tracking
-      term is a slack variable. At an episode's first step the plan starts from the reference
+      multiple-shooting form (the plan's defects enter as constants). At an episode's first
+      step the plan starts from the reference
       (crank at omega_ref, rod at rest, holding torque) and ``start_iterations`` SQP
       iterations are run.
 
-    ``horizon`` (steps, default one crank period at the reference speed, rounded up): the
-    horizon has no terminal cost; one period covers the whole forcing cycle (harmonics at
-    omega and 2 omega), which is what decides the next voltage.
+    ``horizon`` (steps, default one crank period at the reference speed, rounded up; with
+    ``omega_ref_range`` at the lowest speed). There is no terminal cost: one period covers
+    the whole forcing cycle (harmonics at omega and 2 omega), and a longer horizon changes
+    the closed loop little while its cost grows with it; a shorter one loses part of the
+    cycle. The controller does not know when the episode ends (nor does the protocol tell
+    it), so unlike the episode's optimum it never trades the rod's state after the end for
+    smaller deflections before it.
 
     Solver failures: when OSQP does not report "solved" (e.g. iteration limit, or an
     inaccurate solution), the controller applies the previous plan shifted by one step and
     counts the step in the ``fallbacks`` slot of the state (per episode) and in the
     attribute ``fallbacks`` (all calls since construction). The plan (states, actions, QP
-    duals) travels in the state, so ``predict`` is a function of its arguments; the OSQP
-    problems and the per-episode step maps are caches, one per batch row.
+    duals) travels in the state, so ``predict`` is a function of its arguments up to the
+    solver's tolerance (OSQP keeps its adapted step size between solves); the OSQP problems
+    and the per-episode step maps are caches, one per batch row. ``ms_per_decision``: the
+    mean wall time of a decision so far.
     """
 
     name = "mpc"
