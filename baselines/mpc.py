@@ -131,6 +131,12 @@ class MPC(Controller):
         self.solve_seconds = 0.0
         self.last_status: list[str] = []
 
+    def __getstate__(self) -> dict:
+        """Pickles without the caches (OSQP problems, step maps): they are rebuilt on use."""
+        state = self.__dict__.copy()
+        state.update(_qps={}, _tables={}, _spare=[])
+        return state
+
     # ----- per-row caches ----------------------------------------------------------------------
     def _new_qp(self) -> TrackingQP:
         w = self.weights

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import sys
 
 import gymnasium as gym
@@ -147,6 +148,18 @@ def test_batched_rows_equal_single_rows():
     batched, st = ctrl.predict(np.stack([obs_a, obs_b]))
     assert st.shape == (2, len(ctrl.state_names))
     assert np.allclose(batched, np.stack([single_a, single_b]), atol=1e-6)
+
+
+def test_pickled_controller_decides_the_same():
+    env = gym.make(V0)
+    ctrl = MPC(env, horizon=30)
+    obs, _ = env.reset(seed=1002)
+    action, state = ctrl.predict(obs)
+    obs, *_ = env.step(action)
+    clone = pickle.loads(pickle.dumps(ctrl))
+    a1, _ = ctrl.predict(obs, state, np.array([False]))
+    a2, _ = clone.predict(obs, state, np.array([False]))
+    assert np.allclose(a1, a2, atol=1e-6)
 
 
 def test_solver_failure_falls_back_to_the_shifted_plan_and_is_counted(monkeypatch):
