@@ -57,6 +57,10 @@ from .policy_sets import PolicyEntry, batched, select, task_kwargs
 
 OPEN_LOOP_REFERENCE = "open-loop (rod)"
 OPTIMUM_REFERENCE = "periodic optimum"
+#: Held voltages per cycle of the periodic optimum: one crank period (its hold period then
+#: differs from dt by under dt / 2 per period, 0.1 % at Omega = 0.1) unless more periods fit
+#: in this many steps; the solve is cubic in it.
+OPTIMUM_MAX_STEPS = 400
 COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "rms_w_mm", "peak_w_mm", "failed",
            "failure_time_s", "window_s", "periods", "speed_err_pct", "mean_speed_ratio")
 
@@ -254,6 +258,18 @@ def open_loop_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, proto
     return curve
 
 
+def optimum_speeds(ratios: np.ndarray, step: float) -> np.ndarray:
+    """The speeds of ``ratios`` that are multiples of ``step`` (all of them for step 0, or
+    when none is)."""
+    if not (math.isfinite(step) and step >= 0):
+        raise ValueError(f"optimum_step must be a non-negative number, got {step!r}")
+    if step == 0:
+        return np.asarray(ratios)
+    k = np.asarray(ratios) / step
+    chosen = np.asarray(ratios)[np.abs(k - np.round(k)) < 1e-6]
+    return chosen if chosen.size else np.asarray(ratios)
+
+
 def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
                       progress: bool = False) -> tuple[Curve | None, str]:
     """The periodic optimum per speed (``baselines.optimum.periodic_optimum``: the least
@@ -270,7 +286,7 @@ def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
     kwargs = {k: v for k, v in env_kwargs.items() if k in ("params", "ideal_actuators", "dt")}
     try:
         for i, om in enumerate(tqdm(ratios, desc=OPTIMUM_REFERENCE, unit="speed", disable=not progress)):
-            result = periodic_optimum(float(om), kwargs)
+            result = periodic_optimum(float(om), kwargs, max_steps=OPTIMUM_MAX_STEPS)
             rms[i], peak[i] = float(result["rms_w_mm"]), float(result["peak_w_mm"])
     except ValueError as err:
         return None, f"{OPTIMUM_REFERENCE}: not defined here ({err}), curve skipped"
@@ -285,10 +301,11 @@ def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np
                   out: Path, notices: list[str], command: str) -> list[Path]:
     cfg = env_config(env_id, **env_kwargs)
     p = nominal_params(cfg)
-    window, periods = protocol.windows(np.asarray(ratios) * p.omega_1, cfg["dt"])
-    window_s = window * cfg["dt"]
     out.mkdir(parents=True, exist_ok=True)
-    rows = [row for c in curves for row in c.rows(task_id(env_id), p.omega_1, window_s, periods)]
+    rows = []
+    for c in curves:
+        window, periods = protocol.windows(c.omega_ratio * p.omega_1, cfg["dt"])
+        rows += c.rows(task_id(env_id), p.omega_1, window * cfg["dt"], periods)
     csv_path, json_path, png_path = (out / f"frequency_response.{ext}" for ext in ("csv", "json", "png"))
     with open(csv_path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
@@ -302,7 +319,8 @@ def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np
                                        "run is measured over the window ending at its failure"},
             "notices": notices, "omega_ratio": [float(x) for x in ratios],
             "curves": [{"name": c.name, "kind": c.kind, "note": c.note,
-                        **{k: _listed(getattr(c, k)) for k in ("rms_w_mm", "peak_w_mm", "failed", "failure_time_s",
+                        **{k: _listed(getattr(c, k)) for k in ("omega_ratio", "rms_w_mm", "peak_w_mm", "failed",
+                                                               "failure_time_s",
                                                                "speed_err_pct", "mean_speed_ratio")}}
                        for c in curves]}
     json_path.write_text(json.dumps(data, indent=2))
@@ -368,6 +386,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
                         help="baseline names and/or agent folders (a run folder, or a folder of seed runs: its "
                              "median seed); default: every applicable baseline and the shipped agents of the task")
+    parser.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
+                        help="leave these out of the policies (names as shown, e.g. mpc)")
     parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
                         help=f"env id (default {CONSTANT_SPEED}; on SliderCrank-v0 the x-axis is the reference speed)")
     parser.add_argument("--speeds", default=None, metavar="LO:HI:STEP",
@@ -379,6 +399,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="settling time in rod time constants 1/(zeta omega_1) (default 5)")
     parser.add_argument("--window", type=float, default=SteadyState.min_window_s,
                         help="shortest measurement window [s], rounded up to whole crank periods (default 4)")
+    parser.add_argument("--optimum-step", type=float, default=0.05, metavar="STEP",
+                        help="the periodic optimum (a large least-squares problem per speed) at the grid speeds "
+                             "that are multiples of STEP (default 0.05; 0: every speed)")
     parser.add_argument("--no-references", action="store_true", help="skip the open-loop and optimum curves")
     parser.add_argument("--out", type=Path, default=Path("results/frequency_response"),
                         help="output folder (default results/frequency_response)")
@@ -399,11 +422,12 @@ def _run(args: argparse.Namespace) -> int:
     env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
     ratios = default_speeds() if args.speeds is None else parse_speeds(args.speeds)
     protocol = SteadyState(settle_decays=args.settle_decays, min_window_s=args.window)
-    entries, notices = select(args.policies, env_id, env_kwargs, oracles="never")
+    entries, notices = select(args.policies, env_id, env_kwargs, oracles="never", exclude=args.exclude)
     curves = sweep_entries(entries, env_id, ratios, protocol, task_kwargs(env_kwargs), progress=not args.no_progress)
     if not args.no_references:
         curves.append(open_loop_reference(env_id, task_kwargs(env_kwargs), ratios, protocol))
-        optimum, notice = optimum_reference(env_id, task_kwargs(env_kwargs), ratios, not args.no_progress)
+        optimum, notice = optimum_reference(env_id, task_kwargs(env_kwargs), optimum_speeds(ratios, args.optimum_step),
+                                            not args.no_progress)
         if optimum is not None:
             curves.append(optimum)
         if notice:

@@ -120,7 +120,8 @@ def _agent_entry(spec: str, env_id: str, common: dict, explicit: bool) -> Policy
 
 
 def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
-           agents_root: Path | None = None, oracles: str = "explicit") -> tuple[list[PolicyEntry], list[str]]:
+           agents_root: Path | None = None, oracles: str = "explicit",
+           exclude: tuple[str, ...] | list[str] = ()) -> tuple[list[PolicyEntry], list[str]]:
     """The policies of a sweep and the notices about specs left out.
 
     ``specs=None``: every baseline applicable to ``env_id`` and every shipped agent
@@ -128,7 +129,8 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
     that are not registered (``mpc``, ``optimum`` before they exist) are skipped with a
     notice; an unknown name or an agent of another task raises ``ValueError``. The
     :data:`ORACLES` run when named (``oracles="explicit"``), never (``"never"``: the
-    sweep shows them another way), and are left out of the default list."""
+    sweep shows them another way), and are left out of the default list. ``exclude``:
+    names (as shown) to leave out."""
     import baselines
 
     common = task_kwargs(env_kwargs)
@@ -146,7 +148,7 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
             entry = _agent_entry(spec, env_id, common, explicit)
             if entry is not None:
                 entries.append(entry)
-        elif spec in applicable:
+        elif spec in applicable or (spec in ORACLES and spec in _applicable_oracles(env_id, common)):
             entries.append(PolicyEntry(name=spec, spec=spec, kind="baseline", env_kwargs=common))
         elif spec in baselines.BASELINES:
             raise ValueError(f"policies: the baseline {spec!r} does not apply to {task_id(env_id)}")
@@ -155,9 +157,22 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
         else:
             raise ValueError(f"policies: unknown {spec!r}; baselines are {sorted(baselines.BASELINES)} "
                              f"or give an agent folder")
+    missing = sorted(set(exclude) - {e.name for e in entries})
+    if missing:
+        notices.append(f"exclude: {missing} are not among the policies")
+    entries = [e for e in entries if e.name not in set(exclude)]
     if not entries:
-        raise ValueError(f"policies: none of {specs} applies to {task_id(env_id)}")
+        raise ValueError(f"policies: none of {specs} applies to {task_id(env_id)} (after exclude={list(exclude)})")
     return entries, notices
+
+
+def _applicable_oracles(env_id: str, env_kwargs: dict) -> list[str]:
+    import baselines
+
+    try:
+        return baselines.applicable(env_id, env_kwargs, oracles=True)
+    except TypeError:  # a registry without oracles
+        return []
 
 
 class RowwisePolicy:

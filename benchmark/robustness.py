@@ -262,6 +262,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
                         help="baseline names and/or agent folders (a run, or a folder of seed runs: its median "
                              "seed); default: every applicable baseline and the shipped agents of the task")
+    parser.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
+                        help="leave these out of the policies (names as shown, e.g. mpc)")
     parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
                         help=f"env id (default {CONSTANT_SPEED})")
     parser.add_argument("--omega-ref", type=float, default=0.4,
@@ -303,7 +305,7 @@ def _run(args: argparse.Namespace) -> int:
                         not args.no_corners)
     seeds = E.default_seeds(args.episodes, args.seed_start)
     entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")),
-                              oracles="explicit")
+                              oracles="explicit", exclude=args.exclude)
     results = []
     with tqdm(total=len(entries) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
               mininterval=1.0) as bar:

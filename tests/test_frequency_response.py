@@ -24,8 +24,9 @@ def _rows(path):
 
 def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     out = tmp_path / "fr"
-    rc = cli(["frequency-response", "--policies", "open-loop", "fl", "--speeds", "0.3,0.4,0.5",
-              "--settle-decays", "0.5", "--window", "0.5", "--out", str(out), "--no-progress"])
+    rc = cli(["frequency-response", "--policies", "open-loop", "fl", "--speeds", "0.4,0.5",
+              "--settle-decays", "0.5", "--window", "0.5", "--optimum-step", "0.5", "--out", str(out),
+              "--no-progress"])
     assert rc == 0
     rows = _rows(out / "frequency_response.csv")
     assert tuple(rows[0]) == F.COLUMNS
@@ -37,16 +38,16 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     by = {(r["policy"], float(r["omega_ratio"])): r for r in rows}
     # the open loop's steady orbit at Omega = 0.5 is beyond l/10: a failure, kept and flagged
     assert by[("open-loop", 0.5)]["failed"] == "1" and float(by[("open-loop", 0.5)]["failure_time_s"]) > 0
-    assert by[("open-loop", 0.3)]["failed"] == "0"
+    assert by[("open-loop", 0.4)]["failed"] == "0"
     assert float(by[("open-loop", 0.5)]["peak_w_mm"]) > 30.0
     data = json.loads((out / "frequency_response.json").read_text())
-    assert data["omega_ratio"] == [0.3, 0.4, 0.5]
+    assert data["omega_ratio"] == [0.4, 0.5]
     assert {c["name"] for c in data["curves"]} == names
     assert any("periodic optimum" in n for n in data["notices"]) != _has_optimum()
     assert (out / "frequency_response.png").stat().st_size > 10_000
-    if optimum:  # the floor of the steady states, below the open loop's (which starts on its orbit)
-        for om in (0.3, 0.4):
-            assert float(by[(F.OPTIMUM_REFERENCE, om)]["rms_w_mm"]) < float(by[("open-loop", om)]["rms_w_mm"])
+    if optimum:  # the floor of the steady states, below the rod's open-loop orbit at the 1/2 resonance
+        assert (F.OPTIMUM_REFERENCE, 0.4) not in by  # only at multiples of --optimum-step
+        assert float(by[(F.OPTIMUM_REFERENCE, 0.5)]["rms_w_mm"]) < float(by[(F.OPEN_LOOP_REFERENCE, 0.5)]["rms_w_mm"])
 
 
 def _has_optimum() -> bool:
@@ -109,6 +110,9 @@ def test_default_grid_and_speed_parsing():
     assert steps[near].max() <= 0.0101 and steps[~near].max() >= 0.049
     np.testing.assert_allclose(F.parse_speeds("0.1:0.3:0.1"), [0.1, 0.2, 0.3])
     np.testing.assert_allclose(F.parse_speeds("0.4,0.2"), [0.2, 0.4])
+    np.testing.assert_allclose(F.optimum_speeds(grid, 0.05), np.round(np.arange(0.1, 1.1001, 0.05), 4))
+    np.testing.assert_array_equal(F.optimum_speeds(grid, 0), grid)
+    np.testing.assert_array_equal(F.optimum_speeds(np.array([0.33]), 0.05), [0.33])
     for bad in ("0.3:0.1:0.1", "0:1:0.5", "a,b", "0.1:1:0"):
         with pytest.raises(ValueError, match="speeds"):
             F.parse_speeds(bad)
@@ -125,6 +129,10 @@ def test_unregistered_and_unknown_policies():
         assert names == ["open-loop"] and "mpc" in notices[0]
     with pytest.raises(ValueError, match="policies"):
         select(["no-such-controller"], "SliderCrankConstantSpeed-v0")
+    entries, notices = select(["open-loop", "fl"], "SliderCrankConstantSpeed-v0", exclude=["fl", "nope"])
+    assert [e.name for e in entries] == ["open-loop"] and "nope" in notices[-1]
+    with pytest.raises(ValueError, match="exclude"):
+        select(["fl"], "SliderCrankConstantSpeed-v0", exclude=["fl"])
     with pytest.raises(ValueError, match="does not apply"):
         select(["smc-eq"], "SliderCrank-v0")
 
