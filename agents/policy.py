@@ -1,8 +1,11 @@
 """Load a trained agent as a policy with the stable-baselines3 ``predict`` protocol.
 
-A run folder (or a shipped agent under ``agents/trained/NAME/``) holds ``model.zip``,
-``vecnormalize.pkl`` (observation statistics) and ``meta.json`` (algorithm, env id, env
-kwargs). :func:`load_agent` returns a :class:`NormalizedPolicy` that normalizes raw
+A run folder holds ``model.zip``, ``vecnormalize.pkl`` (observation statistics) and
+``meta.json`` (algorithm, env id, env kwargs, seed). A shipped agent ``agents/trained/NAME/``
+is either one run folder or a folder of seed runs ``NAME/seed0 .. NAME/seedK`` (the same
+training with K + 1 seeds); where one model stands for the folder, it is the *median seed*
+(:func:`shipped_run`): the run whose final training evaluation (the last mean return in its
+``evaluations.npz``) is the median over the seeds. :func:`load_agent` returns a :class:`NormalizedPolicy` that normalizes raw
 environment observations exactly as during training, so the generic evaluator can run it
 beside the baselines. A residual agent (``meta.json`` holds a ``"residual"`` spec, see
 :mod:`agents.residual`) comes back as a :class:`~agents.residual.ResidualPolicy`: the base
@@ -57,14 +60,44 @@ class NormalizedPolicy:
                                   deterministic=deterministic)
 
 
+def seed_runs(folder: str | Path) -> list[Path]:
+    """The run folders (model.zip + meta.json) directly inside ``folder``, sorted by their
+    training seed (meta.json's ``seed``); empty if ``folder`` holds no seed runs."""
+    base = Path(folder)
+    if not base.is_dir():
+        return []
+    runs = [p for p in base.iterdir() if (p / "model.zip").is_file() and (p / "meta.json").is_file()]
+    return sorted(runs, key=lambda p: (int(json.loads((p / "meta.json").read_text())["seed"]), p.name))
+
+
+def final_eval_return(run: str | Path) -> float:
+    """The last mean return of a run's periodic training evaluation (``evaluations.npz``)."""
+    path = Path(run) / "evaluations.npz"
+    if not path.is_file():
+        raise ValueError(f"no evaluations.npz in {run}: the median seed is chosen by the final evaluation")
+    with np.load(path) as data:
+        return float(np.mean(data["results"][-1]))
+
+
+def shipped_run(folder: str | Path) -> Path:
+    """The run that stands for an agent folder: the folder itself if it is a run, else its
+    median seed by :func:`final_eval_return` (the lower median for an even count)."""
+    p = Path(folder)
+    if (p / "model.zip").is_file():
+        return p
+    runs = seed_runs(p)
+    if not runs:
+        raise ValueError(f"no model.zip in {p} nor in seed subfolders (expected a run folder or agents/trained/NAME)")
+    order = sorted(range(len(runs)), key=lambda i: (final_eval_return(runs[i]), i))
+    return runs[order[(len(runs) - 1) // 2]]
+
+
 def find_model_dir(path: str | Path) -> Path:
-    """Accept a run/agent folder or the path of its model.zip."""
+    """Accept a run folder, the path of its model.zip, or a folder of seed runs (its median seed)."""
     p = Path(path)
     if p.suffix == ".zip":
         p = p.parent
-    if not (p / "model.zip").is_file():
-        raise ValueError(f"no model.zip in {p} (expected a run folder or agents/trained/NAME)")
-    return p
+    return shipped_run(p)
 
 
 def load_agent(path: str | Path):
@@ -91,7 +124,8 @@ def load_agent(path: str | Path):
             mean = vecnorm.obs_rms.mean.astype(np.float32)
             var = vecnorm.obs_rms.var.astype(np.float32)
         clip, eps = float(vecnorm.clip_obs), float(vecnorm.epsilon)
-    meta.setdefault("name", folder.name)
+    given = Path(path).parent if Path(path).suffix == ".zip" else Path(path)
+    meta.setdefault("name", given.name if given != folder else folder.name)
     agent = NormalizedPolicy(model, mean, var, clip, eps, meta)
     if meta.get("residual") is None:
         return agent
@@ -102,6 +136,7 @@ def load_agent(path: str | Path):
 
 
 def shipped_agents(root: str | Path | None = None) -> list[Path]:
-    """Folders of the agents shipped in ``agents/trained``."""
+    """Folders of the agents shipped in ``agents/trained`` (run folders or folders of seed runs)."""
     base = Path(root) if root is not None else Path(__file__).parent / "trained"
-    return sorted(p for p in base.glob("*") if (p / "model.zip").is_file() and (p / "meta.json").is_file())
+    return sorted(p for p in base.glob("*") if ((p / "model.zip").is_file() and (p / "meta.json").is_file())
+                  or seed_runs(p))
