@@ -61,6 +61,8 @@ OPTIMUM_REFERENCE = "periodic optimum"
 #: differs from dt by under dt / 2 per period, 0.1 % at Omega = 0.1) unless more periods fit
 #: in this many steps; the solve is cubic in it.
 OPTIMUM_MAX_STEPS = 400
+#: Bottom of the figure's deflection axes [mm]; the exact values are in the CSV and JSON.
+PLOT_FLOOR_MM = 0.01
 COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "rms_w_mm", "peak_w_mm", "failed",
            "failure_time_s", "window_s", "periods", "speed_err_pct", "mean_speed_ratio")
 
@@ -335,7 +337,9 @@ def _listed(a: np.ndarray) -> list:
 def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
     """RMS and peak w(l/2) against Omega (and the speed error on SliderCrank-v0); failed
     runs are crosses at the value measured up to the failure; speeds at which the rod
-    reference diverged are triangles at the rod length ``rod_mm``."""
+    reference diverged are triangles at the rod length ``rod_mm``. The deflection axes are
+    logarithmic from :data:`PLOT_FLOOR_MM` (smaller values are drawn on it) to twice the rod
+    length."""
     fail_mm = W_FAIL_PER_LENGTH * rod_mm
     import matplotlib
 
@@ -357,6 +361,7 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
             policy_index += 1
         for ax, (key, _label) in zip(axes, panels):
             y = getattr(c, key)
+            y = y if key == "speed_err_pct" else np.maximum(y, PLOT_FLOOR_MM)
             if c.kind == "reference" and key == "speed_err_pct":
                 continue
             ax.plot(c.omega_ratio, np.where(c.failed, np.nan, y), label=c.name, **style)
@@ -371,6 +376,7 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
         ax.set_ylabel(label)
         if key != "speed_err_pct":
             ax.set_yscale("log")
+            ax.set_ylim(PLOT_FLOOR_MM * 0.8, 2 * rod_mm)
         ax.grid(alpha=0.3, which="both")
     axes[-1].set_xlabel("Omega = omega_ref / omega_1" + (" (reference speed)" if free else ""))
     axes[0].legend(fontsize=7, ncol=3, loc="upper left")
