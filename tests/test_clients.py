@@ -173,7 +173,10 @@ def test_skrl_wraps_the_native_vector_env(env_id):
 def test_tianshou_vector_envs_of_gym_make(venv_cls):
     tianshou_env = pytest.importorskip("tianshou.env", reason=EXTRA)
     env_id, num_envs, steps = V0_ID, 2, 6
-    venv = getattr(tianshou_env, venv_cls)([lambda: gym.make(env_id) for _ in range(num_envs)])
+    # fork: importing torchrl (an earlier test) sets the global start method to spawn, whose
+    # workers each import everything again (SB3's test covers fresh worker processes)
+    options = {"context": "fork"} if venv_cls == "SubprocVectorEnv" else {}
+    venv = getattr(tianshou_env, venv_cls)([lambda: gym.make(env_id) for _ in range(num_envs)], **options)
     obs_space, act_space = spaces_of(env_id)
     actions = small_actions(act_space, steps, num_envs)
     ref_obs, ref_rewards = reference_steps(env_id, [3, 4], actions, first_reset="seed-then-reset")
