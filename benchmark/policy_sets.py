@@ -4,7 +4,7 @@ Shared by ``slidercrank frequency-response`` and ``slidercrank robustness``. A s
 baseline name (``baselines.BASELINES``: ``mpc`` and ``optimum`` take part once they are
 registered there) or a trained agent: a run folder holding ``model.zip`` + ``meta.json``,
 or a folder of seed runs ``NAME/seed0 .. NAME/seedK`` (multi-seed training), of which the
-median seed is run (:func:`agent_run`).
+median seed is run (:func:`agent_run`, through :func:`agents.policy.shipped_run`).
 
 A sweep varies the operating point or the plant itself, so the keys that describe a
 *training distribution* (:data:`DISTRIBUTION_KEYS`) are removed from an agent's recorded
@@ -35,44 +35,24 @@ def task_kwargs(env_kwargs: dict | None) -> dict:
     return {k: v for k, v in dict(env_kwargs or {}).items() if k not in DISTRIBUTION_KEYS}
 
 
-def seed_runs(folder: Path) -> list[Path]:
-    """The run folders ``seed*`` in ``folder`` that hold a model (sorted by seed number)."""
-    runs = [p for p in Path(folder).glob("seed*") if (p / "model.zip").is_file() and (p / "meta.json").is_file()]
-
-    def number(p: Path) -> int:
-        digits = p.name[4:]
-        return int(digits) if digits.isdigit() else 10**9
-
-    return sorted(runs, key=lambda p: (number(p), p.name))
-
-
 def is_agent_folder(path: str | Path) -> bool:
     """A run folder (model.zip) or a folder of seed runs."""
+    from agents.policy import seed_runs
+
     p = Path(path)
-    return (p / "model.zip").is_file() or (p.is_dir() and bool(seed_runs(p)))
+    return (p / "model.zip").is_file() or bool(seed_runs(p))
 
 
 def agent_run(folder: str | Path) -> tuple[Path, str]:
-    """(run folder to evaluate, how it was chosen) for an agent spec.
+    """(run folder to evaluate, how it was chosen) for an agent spec: a run folder itself,
+    or the median seed of a folder of seed runs (:func:`agents.policy.shipped_run`)."""
+    from agents.policy import shipped_run
 
-    A folder of seed runs gives its median seed through ``benchmark.stats.median_seed_run``
-    when that module provides it, else its first seed run."""
     p = Path(folder)
     if p.suffix == ".zip":
         p = p.parent
-    if (p / "model.zip").is_file():
-        return p, "run folder"
-    runs = seed_runs(p)
-    if not runs:
-        raise ValueError(f"policies: {folder} holds neither model.zip nor seed*/model.zip")
-    try:
-        from . import stats
-    except ImportError:
-        stats = None
-    picker = getattr(stats, "median_seed_run", None)
-    if picker is not None:
-        return Path(picker(p)), "median seed"
-    return runs[0], "first seed run (no median-seed picker available)"
+    run = shipped_run(p)
+    return run, "run folder" if run == p else "median seed"
 
 
 def _agent_folders(root: Path | None = None) -> list[Path]:

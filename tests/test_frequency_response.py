@@ -139,9 +139,9 @@ def test_unregistered_and_unknown_policies():
 
 def test_folder_of_seed_runs_runs_one_seed(tmp_path):
     pytest.importorskip("stable_baselines3")
-    from agents.policy import shipped_agents
+    from agents.policy import shipped_agents, shipped_run
 
-    source = next(p for p in shipped_agents() if p.name == "ppo_constant_speed")
+    source = shipped_run(next(p for p in shipped_agents() if p.name == "ppo_constant_speed"))
     multi = tmp_path / "ppo_multi"
     for seed in (0, 1):
         shutil.copytree(source, multi / f"seed{seed}")
