@@ -1,7 +1,8 @@
 """``slidercrank compare``: several policies on the same seeds, one table, a few figures.
 
 Policies are specs as for ``slidercrank evaluate`` (baseline names or trained agents,
-``PATH.zip`` or an agent folder). Default: every baseline applicable to each env (the
+``PATH.zip``, a run folder or a folder of seed runs, whose median seed stands for it).
+Default: every baseline applicable to each env (the
 ``mpc`` controller and, on the constant-speed task with the real limits, the ``optimum``
 oracle included), plus every agent shipped under ``agents/trained/*/`` (each evaluated
 only on the env id and actuator setting recorded in its ``meta.json``). Each env is run
@@ -9,9 +10,11 @@ with the real actuator limits, the paper's ideal actuators, or both (``--actuato
 
 The ``optimum`` is the floor row of its table: every row that ran the same episodes gets
 the optimality gap ``gap_pct`` (% above the optimum's RMS w(l/2), per episode, then
-averaged); every row gets the decision cost ``decision_us`` (mean wall time of a
-``predict`` call). Rows are sorted by RMS deflection within each table. A baseline whose
-optional solver is missing (``mpc`` without OSQP) is left out with a notice.
+averaged); an agent evaluated on its own training config (a speed range, randomization,
+noise, delay) gets its gap from the optimum run on those episodes too. Every row gets
+the decision cost ``decision_us`` (mean wall time of a ``predict`` call). Rows are sorted
+by RMS deflection within each table. A baseline whose optional solver is missing (``mpc``
+without OSQP) is left out with a notice.
 
 Writes under ``--out``: ``comparison.md`` (command + markdown table), ``comparison.csv``
 (means and CI half-widths), ``episodes.csv``, ``comparison.json``, ``comparison_bars.png``
@@ -33,12 +36,11 @@ from pathlib import Path
 
 from agents.policy import shipped_agents
 
-from .evaluate import ENV_IDS, _json_arg, add_protocol_args, is_agent_spec, load_policy, short_id
+from .evaluate import ENV_IDS, _json_arg, add_protocol_args, agent_run, is_agent_spec, load_policy, short_id
 
 
 def _agent_meta(spec: str) -> dict:
-    folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
-    meta_path = folder / "meta.json"
+    meta_path = agent_run(spec) / "meta.json"
     if not meta_path.is_file():
         raise ValueError(f"policies: no meta.json beside {spec} (needs env_id, algo, env_kwargs)")
     meta = json.loads(meta_path.read_text())
@@ -124,9 +126,31 @@ def _run(args: argparse.Namespace) -> int:
         evaluations.append(E.evaluate(policy, env_id, kwargs, seeds=seeds, name=name, progress=progress))
     if bar is not None:
         bar.close()
-    E.add_optimality_gaps(evaluations)
+    E.add_optimality_gaps(evaluations + hidden_floors(evaluations, seeds, progress))
     _write(by_table(evaluations), args.out, seeds)
     return 0
+
+
+def hidden_floors(evaluations: list, seeds: list[int], progress: bool) -> list:
+    """The optimum on the episodes of every evaluation that no optimum row shares (an agent
+    run on its own training config: a speed range, randomization, noise, delay), where the
+    optimum applies: used for the gap only, not shown as rows."""
+    import baselines
+    from slidercrank_env import evaluation as E
+
+    from .evaluate import GYM_MAKE_KWARGS
+
+    floors = [ev for ev in evaluations if ev.name == "optimum"]
+    extra: list = []
+    for ev in evaluations:
+        if any(E.same_episodes(ev, f) for f in floors + extra):
+            continue
+        task = {k: v for k, v in ev.env_kwargs.items() if k not in GYM_MAKE_KWARGS}
+        if not baselines.Optimum.applies(ev.env_id, task):
+            continue
+        extra.append(E.evaluate(baselines.make("optimum", ev.env_id, ev.env_kwargs), ev.env_id, ev.env_kwargs,
+                                seeds=seeds, name="optimum", progress=progress))
+    return extra
 
 
 def by_table(evaluations: list) -> list:

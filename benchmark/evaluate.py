@@ -27,9 +27,20 @@ short_id = task_id
 
 
 def is_agent_spec(spec: str) -> bool:
-    """A trained agent (a .zip or a folder holding model.zip) rather than a baseline name."""
+    """A trained agent (a .zip, a run folder holding model.zip, or a folder of seed runs)
+    rather than a baseline name."""
+    from agents.policy import seed_runs
+
     p = Path(spec)
-    return spec.endswith(".zip") or (p.is_dir() and (p / "model.zip").is_file())
+    return spec.endswith(".zip") or (p.is_dir() and ((p / "model.zip").is_file() or bool(seed_runs(p))))
+
+
+def agent_run(spec: str) -> Path:
+    """The run folder of an agent spec: the .zip's folder, the run folder, or the median seed
+    of a folder of seed runs (:func:`agents.policy.find_model_dir`)."""
+    from agents.policy import find_model_dir
+
+    return find_model_dir(spec)
 
 
 def default_env(spec: str) -> str:
@@ -50,7 +61,7 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
 
         if options:
             raise ValueError("options: controller options apply to baselines, not to trained agents")
-        folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
+        folder = agent_run(spec)
         if not (folder / "model.zip").is_file() or not (folder / "meta.json").is_file():
             raise ValueError(f"policy: {spec} needs model.zip and meta.json (env_id, algo, env_kwargs) in {folder}")
         agent = load_agent(spec)

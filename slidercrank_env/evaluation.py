@@ -45,7 +45,8 @@ Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
   divergence) before its time limit.
 * ``decision_us``: the cost of a decision, the mean wall time of the policy's ``predict``
   calls over the episode (``time.perf_counter`` around each call) [microseconds]; an
-  oracle's planning, done in its first call, counts.
+  oracle's planning, done in its first call, counts, and so does any one-time cost paid
+  inside ``predict`` (a numba compilation on a cold cache).
 * ``gap_pct``: the optimality gap, 100 (rms_w / rms_w of the ``optimum`` on the same
   episode - 1) [%]. It needs the optimum's evaluation of the same seeds:
   :func:`add_optimality_gaps` fills it in; NaN until then (and where no optimum applies).

@@ -198,7 +198,8 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
                          "--episodes", "1", "--out", str(out), "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out / "comparison.csv")))
     assert sorted((r["policy"], r["env"]) for r in rows) == [("open-loop", CS), ("ppo-cs", CS)]
-    assert all(r["gap_pct"] == "nan" for r in rows)  # no optimum among the policies
+    gaps = {r["policy"]: float(r["gap_pct"]) for r in rows}  # no optimum row: hidden floors on each row's episodes
+    assert gaps["open-loop"] > 30.0 and np.isfinite(gaps["ppo-cs"])
     assert all(float(r["decision_us"]) > 0 for r in rows)
     assert evaluate.main(["--policy", str(folder), "--episodes", "1", "--out", str(tmp_path / "ev"),
                           "--no-progress"]) == 0
@@ -294,3 +295,15 @@ def test_compare_shows_the_optimum_floor_and_the_gap(tmp_path):
             assert float(r["gap_pct"]) == pytest.approx(100 * (float(r["rms_w_mm"]) / opt[r["seed"]] - 1), rel=1e-9)
     text = (out / "comparison.md").read_text()
     assert "| optimum |" in text and METRICS_GAP_HEADER in text and "decision" in text
+
+
+def test_compare_gives_an_agent_on_its_own_episodes_its_gap():
+    from benchmark import compare
+
+    delayed = E.evaluate(Constant([0.1]), CS, {**SHORT, "action_delay": 2}, seeds=[1, 2], name="agent")
+    floors = compare.hidden_floors([delayed], [1, 2], progress=False)
+    assert len(floors) == 1 and floors[0].name == "optimum" and E.same_episodes(delayed, floors[0])
+    assert floors[0].trajectories[0].length == 60  # the agent's own time limit
+    E.add_optimality_gaps([delayed] + floors)
+    assert all(m["gap_pct"] > 0 for m in delayed.metrics)
+    assert compare.hidden_floors([E.evaluate(Constant([0.0, 0.1]), V0, SHORT, seeds=[1])], [1], progress=False) == []
