@@ -113,7 +113,7 @@ def _run(args: argparse.Namespace) -> int:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(jobs), desc="compare", unit="policy")
-    evaluations = []
+    evaluations, agent_jobs = [], []
     for spec, env_id, kwargs in jobs:
         try:
             policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs)
@@ -124,11 +124,28 @@ def _run(args: argparse.Namespace) -> int:
             if bar is not None:
                 bar.update(1)
         evaluations.append(E.evaluate(policy, env_id, kwargs, seeds=seeds, name=name, progress=progress))
+        if is_agent_spec(spec):
+            agent_jobs.append((spec, evaluations[-1]))
     if bar is not None:
         bar.close()
-    E.add_optimality_gaps(evaluations + hidden_floors(evaluations, seeds, progress))
+    floors = hidden_floors(evaluations, seeds, progress)
+    E.add_optimality_gaps(evaluations + floors)
     _write(by_table(evaluations), args.out, seeds)
+    _write_seed_statistics(agent_jobs, evaluations, floors, seeds, args.out, progress)
     return 0
+
+
+def _write_seed_statistics(agent_jobs, evaluations, floors, seeds, out: Path, progress: bool) -> None:
+    from . import across_seeds
+
+    groups = across_seeds.evaluate_seeds(agent_jobs, seeds, progress)
+    if not groups:
+        return
+    across_seeds.add_gaps(groups, [ev for ev in evaluations + floors if ev.name == "optimum"])
+    agent_names = {Path(spec).name for spec, _ev in agent_jobs}
+    text = across_seeds.write(groups, [ev for ev in evaluations if ev.name not in agent_names], out)
+    print(f"\nacross seeds (IQM [95 % CI]):\n\n{text}\n\nwrote {out}/seeds.md seeds.csv seeds.json "
+          f"performance_profile_*.png")
 
 
 def hidden_floors(evaluations: list, seeds: list[int], progress: bool) -> list:

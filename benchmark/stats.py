@@ -26,7 +26,6 @@ replicates in Python); ``tests/test_stats.py`` checks it against the ``rliable``
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -230,11 +229,10 @@ def across_seeds(evaluations: Sequence, metrics: Sequence[str] | None = None, *,
 
 # ----- seed folders --------------------------------------------------------------------------
 def seed_runs(folder: str | Path) -> list[Path]:
-    """The run folders (model.zip + meta.json) directly inside ``folder``, sorted by their
-    training seed (meta.json's ``seed``); empty if ``folder`` holds no seed subfolders."""
-    runs = [p for p in Path(folder).iterdir() if p.is_dir() and (p / "model.zip").is_file()
-            and (p / "meta.json").is_file()] if Path(folder).is_dir() else []
-    return sorted(runs, key=lambda p: (int(json.loads((p / "meta.json").read_text())["seed"]), p.name))
+    """The seed runs of an agent folder, sorted by training seed (:func:`agents.policy.seed_runs`)."""
+    from agents.policy import seed_runs as runs_of
+
+    return runs_of(folder)
 
 
 def median_seed(runs: str | Path | Sequence[Path], score: Mapping[str, float] | Callable[[Path], float]) -> Path:
