@@ -5,7 +5,8 @@ Policies are specs as for ``slidercrank evaluate`` (baseline names or trained ag
 Default: every baseline applicable to each env (the
 ``mpc`` controller and, on the constant-speed task with the real limits, the ``optimum``
 oracle included), plus every agent shipped under ``agents/trained/*/`` (each evaluated
-only on the env id and actuator setting recorded in its ``meta.json``). Each env is run
+only on the env id and actuator setting recorded in its ``meta.json``, on the table's task:
+of its training config it keeps only what shapes its observation). Each env is run
 with the real actuator limits, the paper's ideal actuators, or both (``--actuators``).
 
 The ``optimum`` is the floor row of its table: every row that ran the same episodes gets
@@ -49,8 +50,14 @@ def _agent_meta(spec: str) -> dict:
     return meta
 
 
+#: What an agent keeps of its training config on the comparison's task: what shapes its observation.
+AGENT_LAYOUT_KEYS = ("params", "observation")
+
+
 def plan(policies: list[str] | None, envs: list[str], actuators: list[str], common_kwargs: dict) -> list[tuple]:
-    """The (spec, env_id, env_kwargs) jobs, grouped by env then actuator setting."""
+    """The (spec, env_id, env_kwargs) jobs, grouped by env then actuator setting. Every job
+    of a table runs that table's task: an agent too, keeping only its :data:`AGENT_LAYOUT_KEYS`
+    (not its training distribution: speed range, randomization, noise, delay, time limit)."""
     import baselines
 
     specs = policies if policies is not None else (list(baselines.BASELINES) +
@@ -69,7 +76,8 @@ def plan(policies: list[str] | None, envs: list[str], actuators: list[str], comm
                     meta = _agent_meta(spec)
                     agent_ideal = bool(meta.get("env_kwargs", {}).get("ideal_actuators", False))
                     if short_id(meta["env_id"]) == short_id(env_id) and agent_ideal == (act == "ideal"):
-                        jobs.append((spec, meta["env_id"], None))
+                        own = meta.get("env_kwargs", {})
+                        jobs.append((spec, meta["env_id"], {**kwargs, **{k: own[k] for k in AGENT_LAYOUT_KEYS if k in own}}))
                         used.add(spec)
                 elif spec in names:
                     jobs.append((spec, env_id, kwargs))
@@ -116,7 +124,7 @@ def _run(args: argparse.Namespace) -> int:
     evaluations, agent_jobs = [], []
     for spec, env_id, kwargs in jobs:
         try:
-            policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs)
+            policy, name, env_id, kwargs = load_policy(spec, env_id, kwargs, own_kwargs=False)
         except ImportError as err:
             print(f"slidercrank compare: {spec} left out: {err}", file=sys.stderr)
             continue

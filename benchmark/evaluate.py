@@ -49,13 +49,14 @@ def default_env(spec: str) -> str:
 
 
 def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = None,
-                options: dict | None = None):
+                options: dict | None = None, own_kwargs: bool = True):
     """Resolve a policy spec to ``(policy, name, env_id, env_kwargs)``.
 
     Baseline names go to :func:`baselines.make` (``options`` to its constructor); an agent
     (``PATH.zip`` or its folder) is loaded with :func:`agents.policy.load_agent`, which
     normalizes observations with the saved VecNormalize statistics; its env id and kwargs
-    come from its ``meta.json`` unless given."""
+    come from its ``meta.json`` unless given (``env_kwargs`` update them; with
+    ``own_kwargs=False`` they replace them)."""
     if is_agent_spec(spec):
         from agents.policy import load_agent
 
@@ -65,7 +66,7 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
         if not (folder / "model.zip").is_file() or not (folder / "meta.json").is_file():
             raise ValueError(f"policy: {spec} needs model.zip and meta.json (env_id, algo, env_kwargs) in {folder}")
         agent = load_agent(spec)
-        kwargs = {**agent.env_kwargs, **dict(env_kwargs or {})}
+        kwargs = {**(agent.env_kwargs if own_kwargs else {}), **dict(env_kwargs or {})}
         return agent, agent.name, short_id(env_id or agent.env_id), kwargs
     import baselines
 

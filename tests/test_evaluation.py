@@ -209,11 +209,15 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
 def test_default_compare_plan_covers_every_applicable_baseline():
     import baselines
     from benchmark import compare
+    from benchmark.evaluate import is_agent_spec
 
-    jobs = compare.plan(None, [V0, CS], ["real", "ideal"], {})
-    baseline_jobs = [(s, e, kw["ideal_actuators"]) for s, e, kw in jobs if kw is not None]
+    jobs = compare.plan(None, [V0, CS], ["real", "ideal"], {"omega_ref": 0.35})
+    baseline_jobs = [(s, e, kw["ideal_actuators"]) for s, e, kw in jobs if not is_agent_spec(s)]
+    agent_jobs = [kw for s, e, kw in jobs if is_agent_spec(s)]
+    assert agent_jobs and all(kw["omega_ref"] == 0.35 and "omega_ref_range" not in kw and "randomize" not in kw
+                              for kw in agent_jobs)  # every row of a table runs the table's task
     expected = [(n, e, ideal) for e in (V0, CS) for ideal in (False, True)
-                for n in baselines.applicable(e, {"ideal_actuators": ideal}, oracles=True)]
+                for n in baselines.applicable(e, {"ideal_actuators": ideal, "omega_ref": 0.35}, oracles=True)]
     assert sorted(baseline_jobs) == sorted(expected)
     assert ("optimum", CS, False) in baseline_jobs  # the floor row: constant speed, real limits only
     assert not any(s == "optimum" and (e == V0 or ideal) for s, e, ideal in baseline_jobs)
