@@ -305,4 +305,7 @@ def _nominal(base: SliderCrankParams, overrides) -> SliderCrankParams:
         return overrides
     if not isinstance(overrides, Mapping):
         raise ValueError(f"nominal_params must be a mapping of parameter overrides, got {type(overrides).__name__}")
-    return base.replace(**dict(overrides))
+    try:
+        return base.replace(**dict(overrides))
+    except TypeError as err:  # an unknown key of the mapping: a bad value of nominal_params
+        raise ValueError(f"nominal_params: {err}") from None
