@@ -113,3 +113,19 @@ def test_second_process_loads_every_kernel_from_the_cache():
     log = (run.stdout + run.stderr).splitlines()
     assert any("data loaded" in line and "step_kernel" in line for line in log)  # it did use the cache
     assert not [line for line in log if "data saved" in line]
+
+
+def test_a_compile_prints_one_notice_on_stderr_and_a_cached_run_none(tmp_path):
+    """Compiling (an empty numba cache) says so on stderr, once per process, however many
+    kernels compile; a process that loads them from the cache prints nothing."""
+    code = ("import numpy as np\n"
+            "from slidercrank_env.envs.starting import orbit_state\n"
+            "from slidercrank_env.physics import SliderCrankModel, SliderCrankParams\n"
+            "out = np.empty(2); orbit_state(np.zeros((1, 4, 2)), 1.0, 1.0, 1.0, 0.5, out)\n"
+            "SliderCrankModel(SliderCrankParams.paper()).midspan_deflection([0.0, 1e-3])\n")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=str(REPO),
+                           env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))) for _ in range(2)]
+    assert [run.returncode for run in runs] == [0, 0], runs[0].stderr
+    notices = [line for line in runs[0].stderr.splitlines() if "compiling the numba kernels" in line]
+    assert len(notices) == 1 and notices[0].startswith("slidercrank_env:")
+    assert "compiling" not in runs[1].stderr

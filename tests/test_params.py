@@ -1,5 +1,5 @@
 """Parameters: validation (ValueError naming the field), presets, round trips and the
-derived numbers of MODEL.md §5."""
+derived numbers of docs/model.md §10."""
 
 from __future__ import annotations
 
@@ -162,7 +162,7 @@ def test_hashable_and_equal_by_value():
     assert P.paper(n_modes=2) != P.paper(n_modes=3)
 
 
-# ----- derived numbers: MODEL.md §5 --------------------------------------------
+# ----- derived numbers: docs/model.md §10 --------------------------------------------
 
 def test_paper_numbers():
     p = P.paper()

@@ -1,8 +1,8 @@
 """Physics of the flexible slider-crank: conservation laws, integrator order, limits and
-independent re-derivations of the equations of motion (MODEL.md §1-7).
+independent re-derivations of the equations of motion (docs/model.md §2-9).
 
 The independent references used here are written with numpy only and never call the
-project's kernels: the n = 1 closed forms of MODEL.md §3, and a general-n Lagrangian
+project's kernels: the n = 1 closed forms of docs/model.md §5, and a general-n Lagrangian
 evaluated by Gauss-Legendre quadrature over the rod with complex-step derivatives
 (exact to rounding, no finite-difference truncation). The sympy derivation lives in
 tests/test_symbolic.py.
@@ -23,6 +23,7 @@ from slidercrank_env.physics import (
     SliderCrankModel,
     SliderCrankParams,
     advance,
+    dynamics,
     reference_solve,
     rk4_step,
     simulate_rk4,
@@ -49,7 +50,7 @@ def _random_states(rng, n, size, q_scale=0.02, speed=10.0):
     return xi, xi_dot
 
 
-# ----- independent reference 1: MODEL.md §3 closed forms for n = 1 ---------------------
+# ----- independent reference 1: docs/model.md §5 closed forms for n = 1 ---------------------
 
 def _geometry(p, th):
     S = p.lam * np.sin(th)
@@ -69,7 +70,7 @@ def _closed_M_tt(p, th, q):
 
 
 def closed_form_terms(p, th, q, thd, qd):
-    """M (2x2) and h (2,) of MODEL.md §3 for n = 1, g = 0, typed from the spec."""
+    """M (2x2) and h (2,) of docs/model.md §5 for n = 1, g = 0, typed from the spec."""
     _, C, pp, dpp, s, c = _geometry(p, th)
     r, l, rA = p.r, p.l, p.rho_A
     omega1 = (np.pi / l) ** 2 * np.sqrt(p.EI / rA)
@@ -300,7 +301,7 @@ def test_mass_matrix_symmetric_positive_definite(n, axial):
 # ----- 5. closed forms for n = 1 and the general quadrature Lagrangian ----------------------
 
 def test_closed_forms_n1():
-    """MODEL.md §3's single-mode M_tt, M_tq, M_qq, h_t, h_q equal the general model."""
+    """docs/model.md §5's single-mode M_tt, M_tq, M_qq, h_t, h_q equal the general model."""
     rng = np.random.default_rng(11)
     p = P.paper(n_modes=1)
     model = SliderCrankModel(p)
@@ -729,3 +730,47 @@ def test_unmanaged_views_alias_their_owner():
     assert np.array_equal(strided, expected)
     assert np.count_nonzero(base) == np.count_nonzero(expected)  # nothing written outside the view
     assert sum_of_scratch(1000) == 999 * 1000 / 2
+
+
+# ----- the public state derivative and the sub-step rule --------------------------------
+@pytest.mark.parametrize("prescribed", [False, True])
+def test_dynamics_is_the_models_state_derivative(prescribed):
+    """dynamics(t, x, u, params) = [x_dot, accelerations] for one state and a batch, from
+    params or a model; with the speed prescribed theta_dd = 0 and the q rows are the
+    prescribed-speed accelerations."""
+    p = SliderCrankParams.paper(n_modes=2)
+    model = SliderCrankModel(p)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-1, 1, (4, 3)) * [3, 1e-3, 1e-3], rng.uniform(-1, 1, (4, 3)) * [6, 1e-2, 1e-2]],
+                       axis=1)
+    u = rng.uniform(-1, 1, (4, 2)) * [1.0, 1000.0]
+    dx = dynamics(0.0, x, u, p, prescribed)
+    assert dx.shape == x.shape
+    np.testing.assert_array_equal(dx[:, :3], x[:, 3:])
+    if prescribed:
+        q_dd, _ = model.prescribed_speed_accelerations(x[:, :3], x[:, 3:], u[:, 1])
+        np.testing.assert_array_equal(dx[:, 3], 0.0)
+        np.testing.assert_array_equal(dx[:, 4:], q_dd)
+    else:
+        np.testing.assert_array_equal(dx[:, 3:], model.accelerations(x[:, :3], x[:, 3:], u[:, 0], u[:, 1]))
+    np.testing.assert_array_equal(dynamics(1.0, x[1], u[1], model, prescribed), dx[1])
+
+
+def test_dynamics_rejects_bad_shapes_and_params():
+    p = SliderCrankParams.paper()
+    with pytest.raises(ValueError, match="x must have shape"):
+        dynamics(0.0, np.zeros(3), [0.0, 0.0], p)
+    with pytest.raises(ValueError, match="u must have shape"):
+        dynamics(0.0, np.zeros(4), [0.0], p)
+    with pytest.raises(ValueError, match="params"):
+        dynamics(0.0, np.zeros(4), [0.0, 0.0], {"n_modes": 1})
+
+
+def test_substeps_is_one_rule_for_stiffness_and_crank_speed():
+    model = SliderCrankModel(SliderCrankParams.paper(n_modes=3))
+    assert substeps(model, 0.01) == 5  # omega_3 h <= 0.3 (docs/model.md §8.2)
+    assert substeps(model, 0.01, crank_speed=0.0) == 5
+    assert substeps(model, 0.01, crank_speed=200.0) == 14  # 200 rad/s x 10 ms / 0.15 rad
+    assert substeps(model, 0.01, crank_speed=-200.0) == 14
+    with pytest.raises(ValueError, match="dt"):
+        substeps(model, 0.0)

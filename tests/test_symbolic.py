@@ -1,6 +1,6 @@
 """The equations of motion against an independent sympy derivation from the Lagrangian.
 
-Built here from MODEL.md §1-4 only (nothing from the project's kernels): R(x, t) = A + x e1
+Built here from docs/model.md §2-5 only (nothing from the project's kernels): R(x, t) = A + x e1
 + w e2, e1 = (cos psi, -sin psi), e2 = (sin psi, cos psi), sin psi = lambda sin theta,
 w = sum_i sin(i pi x / l) q_i, and
 
@@ -139,7 +139,7 @@ def test_paper_model_matches_sympy(n, g):
 
 @pytest.mark.parametrize("g", [0.0, 9.81], ids=["g0", "g9.81"])
 def test_axial_load_model_matches_sympy(g):
-    """Axial load (MODEL.md §4 as implemented): the chord shortening u = 1/2 int w'^2 enters
+    """Axial load (docs/model.md §7 as implemented): the chord shortening u = 1/2 int w'^2 enters
     only the slider position, x_B = r cos theta + (l - u) cos psi_u with
     sin psi_u = r sin theta / (l - u), expanded to first order in u (second order in q)."""
     _compare(2, True, g, seed=50 + int(g))

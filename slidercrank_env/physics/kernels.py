@@ -4,7 +4,7 @@ Everything here is a pure function of (state, input, packed parameters) compiled
 and laid out state-major: a batch of B states is an array (2N, B), so every inner loop runs
 over the batch with a branch-free scalar body that LLVM vectorizes (a single env is B = 1).
 
-Derivation (MODEL.md §1-4, docs/model.md): with e1 = (cos psi, -sin psi),
+Derivation (docs/model.md §2-5): with e1 = (cos psi, -sin psi),
 e2 = (sin psi, cos psi) and psi_dot = p theta_dot, the rod velocity is
 
     R_dot = A_dot + w psi_dot e1 + (w_dot - x psi_dot) e2,
@@ -23,10 +23,10 @@ by :func:`slidercrank_env.physics.model.pack`, shared by the batch; or one set p
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic, overload
-from numba.np.arrayobj import populate_array
+from numba import njit
+from numba.extending import overload
+
+from ._numba import STACK_BYTES, carve, fixed_tuple, keep_alive, stack_empty, unmanaged  # noqa: F401 (toolkit)
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
@@ -36,140 +36,20 @@ PM_SIZE = 7
 JIT = dict(cache=True, error_model="numpy", nogil=True)
 INLINE = dict(JIT, inline="always")
 BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
-STACK_BYTES = 128 * 1024  # most stack memory the stage arrays of one pass may take
 
-# rows of the per-stage scratch array T
+# Rows of the per-stage scratch array T, in docs/model.md's symbols (§2, §5):
+#   T_C    C = cos(psi) = sqrt(1 - lam^2 sin^2 theta)     T_D    1/C
+#   T_P    p = d psi / d theta = lam cos(theta) / C        T_DP   p' = dp/d theta
+#   T_S    s = sin(theta + psi)                             T_CC   c = cos(theta + psi)
+#   T_DD   (1/C)' = d(1/C)/d theta                          T_DDD  (1/C)''
+#   T_A1   A = sum_i a_i q_i                                T_A1D  sum_i a_i q_dot_i
+#   T_Q2   Q = sum_i q_i^2                                  T_Q2D  sum_i q_i q_dot_i
+#   T_U    u(l) = sum_i kappa_i q_i^2 (axial load, §7)      T_XT   X_theta = d x_B / d theta
+#   T_GAM  q_dot^T H q_dot (the slider's Hessian term, §5.4)
+#   T_DEN, T_NUM: the Schur complement of the arrow solve (§5.7)
 (T_C, T_D, T_P, T_DP, T_S, T_CC, T_DD, T_DDD, T_A1, T_A1D, T_Q2, T_Q2D, T_U, T_XT, T_GAM,
  T_DEN, T_NUM) = range(17)
 T_SIZE = 17
-
-
-def unmanaged(arr):
-    """A view of ``arr`` without numba's reference count (a null meminfo); plain Python
-    (``NUMBA_DISABLE_JIT``) gets ``arr`` itself.
-
-    Every array variable of an inlined call costs an atomic incref/decref pair; a step at
-    small batch sizes spent a third of its time in them. Views of an unmanaged array are
-    unmanaged, so their refcount operations become a null test. The caller must keep the
-    owner alive while the view is used (a borrowed argument, or :func:`keep_alive`)."""
-    return arr
-
-
-def keep_alive(obj):
-    """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
-    return None
-
-
-@intrinsic
-def _null_meminfo_view(typingctx, arr):
-    def codegen(context, builder, signature, args):
-        src = context.make_array(arr)(context, builder, value=args[0])
-        dst = context.make_array(arr)(context, builder)
-        for name in ("parent", "nitems", "itemsize", "data", "shape", "strides"):
-            setattr(dst, name, getattr(src, name))
-        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
-        return dst._getvalue()
-    return arr(arr), codegen
-
-
-@intrinsic
-def _use(typingctx, obj):
-    def codegen(context, builder, signature, args):
-        return context.get_dummy_value()
-    return types.none(obj), codegen
-
-
-def stack_empty(shape, dtype):
-    """An uninitialized C-contiguous array of ``shape`` (a tuple) on the stack of the
-    compiled caller, freed when that function returns; plain Python gets ``np.empty``.
-
-    No allocator call (a heap array costs about 20 ns to create and free), and LLVM knows
-    distinct stack arrays do not overlap, so loops over them vectorize as over fresh heap
-    arrays. Call it only outside loops (each call grows the frame) and for small sizes
-    (:data:`STACK_BYTES`); its views carry no reference count, like :func:`unmanaged`."""
-    return np.empty(shape, dtype)
-
-
-def carve(A, offset, shape, dtype):
-    """A C-contiguous ``dtype`` array of ``shape`` viewing the float64 array ``A`` from its
-    word ``offset`` on; no bounds check (the caller's layout guarantees the room), no
-    reference count (the caller keeps ``A`` alive, as with :func:`unmanaged`).
-
-    Compiled, the shape stays the caller's values (a numpy reshape goes through a C helper
-    that hides them from the optimizer), so constant shapes remain constants."""
-    count = int(np.prod(shape))
-    return A[offset:].view(dtype)[:count].reshape(shape)
-
-
-def _is_shape(shape) -> bool:
-    return isinstance(shape, types.UniTuple) and isinstance(shape.dtype, types.Integer)
-
-
-def _c_array(context, builder, arrty, shape_type, shape, data):
-    """The struct of a C-contiguous array ``arrty`` over ``data`` with the dimensions ``shape``."""
-    dims = [context.cast(builder, d, shape_type.dtype, types.intp)
-            for d in cgutils.unpack_tuple(builder, shape, shape_type.count)]
-    itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(arrty.dtype)))
-    strides, step = [], itemsize
-    for d in reversed(dims):
-        strides.insert(0, step)
-        step = builder.mul(step, d)
-    ary = context.make_array(arrty)(context, builder)
-    populate_array(ary, data=data, shape=dims, strides=strides, itemsize=itemsize, meminfo=None)
-    return ary._getvalue()
-
-
-@intrinsic
-def _stack_array(typingctx, shape, dtype):
-    if not (_is_shape(shape) and isinstance(dtype, types.NumberClass)):
-        return None
-    arrty = types.Array(dtype.dtype, shape.count, "C")
-
-    def codegen(context, builder, signature, args):
-        count = context.get_constant(types.intp, 1)
-        for d in cgutils.unpack_tuple(builder, args[0], shape.count):
-            count = builder.mul(count, context.cast(builder, d, shape.dtype, types.intp))
-        data = builder.alloca(context.get_data_type(dtype.dtype), size=count)
-        data.align = 64
-        return _c_array(context, builder, arrty, shape, args[0], data)
-    return arrty(shape, dtype), codegen
-
-
-@intrinsic
-def _carved_array(typingctx, A, offset, shape, dtype):
-    if not (isinstance(A, types.Array) and A.dtype == types.float64 and isinstance(offset, types.Integer)
-            and _is_shape(shape) and isinstance(dtype, types.NumberClass)):
-        return None
-    elem_type = dtype.dtype
-    arrty = types.Array(elem_type, shape.count, "C")
-
-    def codegen(context, builder, signature, args):
-        src = context.make_array(A)(context, builder, value=args[0])
-        first = builder.gep(src.data, [context.cast(builder, args[1], offset, types.intp)])
-        data = builder.bitcast(first, context.get_data_type(elem_type).as_pointer())
-        return _c_array(context, builder, arrty, shape, args[2], data)
-    return arrty(A, offset, shape, dtype), codegen
-
-
-@overload(stack_empty, inline="always")
-def _stack_empty_impl(shape, dtype):
-    return lambda shape, dtype: _stack_array(shape, dtype)
-
-
-@overload(carve, inline="always")
-def _carve_impl(A, offset, shape, dtype):
-    return lambda A, offset, shape, dtype: _carved_array(A, offset, shape, dtype)
-
-
-@overload(unmanaged, inline="always")
-def _unmanaged_impl(arr):
-    if isinstance(arr, types.Array):
-        return lambda arr: _null_meminfo_view(arr)
-
-
-@overload(keep_alive, inline="always")
-def _keep_alive_impl(obj):
-    return lambda obj: _use(obj)
 
 
 def par(ps, k, b):

@@ -60,7 +60,7 @@ def _inputs(u, batch: int, name: str) -> np.ndarray:
 
 
 class SliderCrankModel:
-    """Equations of motion ``M(xi) xi_dd + h(xi, xi_dot) = Q(xi_dot, tau, V)`` (MODEL.md §3).
+    """Equations of motion ``M(xi) xi_dd + h(xi, xi_dot) = Q(xi_dot, tau, V)`` (docs/model.md §5).
 
     >>> model = SliderCrankModel(SliderCrankParams.paper())
     >>> M = model.mass_matrix([0.3, 0.001])

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 STEEL_DENSITY = 7850.0  # kg/m^3, paper Table 1
-PAPER_ROD_RADIUS = 0.02  # m, Table 1's H read in SI (see MODEL.md §8)
+PAPER_ROD_RADIUS = 0.02  # m, Table 1's H read in SI (see docs/model.md §11)
 
 
 def _f(default: float, unit: str, doc: str):
@@ -28,7 +28,7 @@ def _f(default: float, unit: str, doc: str):
 class SliderCrankParams:
     """Parameters of the flexible slider-crank with a piezo-actuated connecting rod.
 
-    Build one with a preset, :meth:`paper` (the default, MODEL.md §5) or
+    Build one with a preset, :meth:`paper` (the default, docs/model.md §10) or
     :meth:`steel_strip`, optionally overriding fields; or from a plain mapping with
     :meth:`from_dict`. Invalid values raise ``ValueError`` naming the field.
     """
@@ -56,7 +56,7 @@ class SliderCrankParams:
     torque_limit: float = _f(1.0, "N m", "motor torque limit")
     voltage_limit: float = _f(1000.0, "V", "piezo voltage limit")
     n_modes: int = field(default=1, metadata={"unit": "1", "doc": "number of pinned-pinned bending modes"})
-    axial_load: bool = field(default=False, metadata={"unit": "-", "doc": "axial-load (geometric stiffness) fidelity, MODEL.md §4"})
+    axial_load: bool = field(default=False, metadata={"unit": "-", "doc": "axial-load (geometric stiffness), docs/model.md §7"})
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -64,7 +64,7 @@ class SliderCrankParams:
     # ----- presets -------------------------------------------------------------
     @classmethod
     def paper(cls, n_modes: int = 1, **overrides: Any) -> SliderCrankParams:
-        """Table 1 of the paper read in SI units (MODEL.md §5). The crank is a bar of the
+        """Table 1 of the paper read in SI units (docs/model.md §10). The crank is a bar of the
         rod's section, so unless overridden ``m_c = rho_A r`` and ``r_c = r/2``."""
         return cls._preset({}, n_modes, overrides)
 

@@ -1,0 +1,180 @@
+"""numba plumbing of the kernels: stack arrays, arrays carved from a buffer, views without
+reference counts, fixed-size tuples, and the one-line notice on stderr while compiling.
+
+Each is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled
+overload inlined into its caller. Nothing here knows the physics.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from numba import types
+from numba.core import cgutils, event
+from numba.extending import intrinsic, overload
+from numba.np.arrayobj import populate_array
+from numba.np.unsafe.ndarray import to_fixed_tuple
+
+#: Most stack memory the stage arrays of one pass may take.
+STACK_BYTES = 128 * 1024
+
+
+def unmanaged(arr):
+    """A view of ``arr`` without numba's reference count (a null meminfo); plain Python
+    (``NUMBA_DISABLE_JIT``) gets ``arr`` itself.
+
+    Every array variable of an inlined call costs an atomic incref/decref pair; a step at
+    small batch sizes spent much of its time in them. Views of an unmanaged array are
+    unmanaged, so their refcount operations become a null test. The caller must keep the
+    owner alive while the view is used (a borrowed argument, or :func:`keep_alive`)."""
+    return arr
+
+
+def keep_alive(obj):
+    """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
+    return None
+
+
+@intrinsic
+def _null_meminfo_view(typingctx, arr):
+    def codegen(context, builder, signature, args):
+        src = context.make_array(arr)(context, builder, value=args[0])
+        dst = context.make_array(arr)(context, builder)
+        for name in ("parent", "nitems", "itemsize", "data", "shape", "strides"):
+            setattr(dst, name, getattr(src, name))
+        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+        return dst._getvalue()
+    return arr(arr), codegen
+
+
+@intrinsic
+def _use(typingctx, obj):
+    def codegen(context, builder, signature, args):
+        return context.get_dummy_value()
+    return types.none(obj), codegen
+
+
+def stack_empty(shape, dtype):
+    """An uninitialized C-contiguous array of ``shape`` (a tuple) on the stack of the
+    compiled caller, freed when that function returns; plain Python gets ``np.empty``.
+
+    No allocator call (a heap array's creation and release are not free), and LLVM knows
+    distinct stack arrays do not overlap, so loops over them vectorize as over fresh heap
+    arrays. Call it only outside loops (each call grows the frame) and for small sizes
+    (:data:`STACK_BYTES`); its views carry no reference count, like :func:`unmanaged`."""
+    return np.empty(shape, dtype)
+
+
+def carve(A, offset, shape, dtype):
+    """A C-contiguous ``dtype`` array of ``shape`` viewing the float64 array ``A`` from its
+    word ``offset`` on; no bounds check (the caller's layout guarantees the room), no
+    reference count (the caller keeps ``A`` alive, as with :func:`unmanaged`).
+
+    Compiled, the shape stays the caller's values (a numpy reshape goes through a C helper
+    that hides them from the optimizer), so constant shapes remain constants."""
+    count = int(np.prod(shape))
+    return A[offset:].view(dtype)[:count].reshape(shape)
+
+
+def _is_shape(shape) -> bool:
+    return isinstance(shape, types.UniTuple) and isinstance(shape.dtype, types.Integer)
+
+
+def _c_array(context, builder, arrty, shape_type, shape, data):
+    """The struct of a C-contiguous array ``arrty`` over ``data`` with the dimensions ``shape``."""
+    dims = [context.cast(builder, d, shape_type.dtype, types.intp)
+            for d in cgutils.unpack_tuple(builder, shape, shape_type.count)]
+    itemsize = context.get_constant(types.intp, context.get_abi_sizeof(context.get_data_type(arrty.dtype)))
+    strides, step = [], itemsize
+    for d in reversed(dims):
+        strides.insert(0, step)
+        step = builder.mul(step, d)
+    ary = context.make_array(arrty)(context, builder)
+    populate_array(ary, data=data, shape=dims, strides=strides, itemsize=itemsize, meminfo=None)
+    return ary._getvalue()
+
+
+@intrinsic
+def _stack_array(typingctx, shape, dtype):
+    if not (_is_shape(shape) and isinstance(dtype, types.NumberClass)):
+        return None
+    arrty = types.Array(dtype.dtype, shape.count, "C")
+
+    def codegen(context, builder, signature, args):
+        count = context.get_constant(types.intp, 1)
+        for d in cgutils.unpack_tuple(builder, args[0], shape.count):
+            count = builder.mul(count, context.cast(builder, d, shape.dtype, types.intp))
+        data = builder.alloca(context.get_data_type(dtype.dtype), size=count)
+        data.align = 64
+        return _c_array(context, builder, arrty, shape, args[0], data)
+    return arrty(shape, dtype), codegen
+
+
+@intrinsic
+def _carved_array(typingctx, A, offset, shape, dtype):
+    if not (isinstance(A, types.Array) and A.dtype == types.float64 and isinstance(offset, types.Integer)
+            and _is_shape(shape) and isinstance(dtype, types.NumberClass)):
+        return None
+    elem_type = dtype.dtype
+    arrty = types.Array(elem_type, shape.count, "C")
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(A)(context, builder, value=args[0])
+        first = builder.gep(src.data, [context.cast(builder, args[1], offset, types.intp)])
+        data = builder.bitcast(first, context.get_data_type(elem_type).as_pointer())
+        return _c_array(context, builder, arrty, shape, args[2], data)
+    return arrty(A, offset, shape, dtype), codegen
+
+
+@overload(stack_empty, inline="always")
+def _stack_empty_impl(shape, dtype):
+    return lambda shape, dtype: _stack_array(shape, dtype)
+
+
+@overload(carve, inline="always")
+def _carve_impl(A, offset, shape, dtype):
+    return lambda A, offset, shape, dtype: _carved_array(A, offset, shape, dtype)
+
+
+@overload(unmanaged, inline="always")
+def _unmanaged_impl(arr):
+    if isinstance(arr, types.Array):
+        return lambda arr: _null_meminfo_view(arr)
+
+
+def fixed_tuple(arr, n):
+    """The first ``n`` items of the 1-D ``arr`` as a tuple; compiled, ``n`` must be a constant."""
+    return tuple(arr[:n])
+
+
+@overload(fixed_tuple, inline="always")
+def _fixed_tuple_impl(arr, n):
+    return lambda arr, n: to_fixed_tuple(arr, n)
+
+
+@overload(keep_alive, inline="always")
+def _keep_alive_impl(obj):
+    return lambda obj: _use(obj)
+
+
+class _CompileNotice(event.Listener):
+    """Prints one line on stderr when this package's kernels start compiling (a numba cache
+    miss: the first use on a machine, or after a change of the source), once per process."""
+
+    shown = False
+
+    def on_start(self, ev) -> None:
+        if _CompileNotice.shown:
+            return
+        func = getattr(ev.data.get("dispatcher"), "py_func", None)
+        if getattr(func, "__module__", "").startswith("slidercrank_env."):
+            _CompileNotice.shown = True
+            print("slidercrank_env: compiling the numba kernels for this machine (first use; cached for later "
+                  "runs) ...", file=sys.stderr, flush=True)
+
+    def on_end(self, ev) -> None:
+        return None
+
+
+event.register("numba:compile", _CompileNotice())
