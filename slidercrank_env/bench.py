@@ -8,7 +8,7 @@ medians over the repeats:
   SliderCrank-v0 and SliderCrankConstantSpeed-v0 against Pendulum-v1, actions drawn
   uniformly from the action box beforehand, episodes reset when they end;
 - the native vector env (``gym.make_vec(..., vectorization_mode="vector_entry_point")``,
-  same-step autoreset) at each N against Gymnasium's CartPoleVectorEnv at the same N;
+  next-step autoreset, Gymnasium's default) at each N against Gymnasium's CartPoleVectorEnv at the same N;
 - SliderCrank-v0 dynamics stepped the typical way, one ``scipy.integrate.solve_ivp``
   call (RK45, default tolerances) per 10 ms control step.
 

@@ -6,8 +6,9 @@
   :class:`SliderCrankConstantSpeedVectorEnv`): prescribed crank speed, piezo voltage only.
 
 Both run one compiled batched step (:mod:`.core`); the single env is a batch of one.
-The SB3 adapter lives in :mod:`slidercrank_env.envs.sb3` (imports stable-baselines3; not
-imported here).
+Each task's reward terms, weights and failure rule are in :mod:`.tasks` (the module to
+edit, docs/extending.md), the observation channels in :mod:`.observation`, the arena's
+named layout in :mod:`.arena`. The SB3 adapter is ``agents/sb3_vec_env.py``.
 """
 
 from .actions import IDEAL_BOUND, scale_action, unscale_action

@@ -3,13 +3,15 @@
 Real actuators (the default): actions are clipped to [-1, 1], so the torque and voltage
 saturate at their limits. Ideal actuators (``ideal_actuators=True``, the paper's
 unlimited actuators): the action box is [-1000, 1000] and nothing inside it is clipped.
-The environments' compiled step clips in place (``envs/core.py``); controllers call
-:func:`scale_action` / :func:`unscale_action`.
+The rule is :func:`clip_action`, compiled into the environments' step (``envs/core.py``)
+and applied by :func:`scale_action` to numpy arrays; controllers call :func:`scale_action`
+/ :func:`unscale_action`.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 #: Half-width of the action box with ideal (unlimited) actuators, in units of the limits.
 IDEAL_BOUND = 1e3
@@ -18,6 +20,20 @@ IDEAL_BOUND = 1e3
 def action_bound(ideal: bool) -> float:
     """Half-width of the action box: 1 (real actuators) or IDEAL_BOUND (ideal)."""
     return IDEAL_BOUND if ideal else 1.0
+
+
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def clip_action(x, bound):
+    """An action (a scalar) clipped to [-bound, bound], by selects: min and max compile to
+    branches, which would keep the step's loops over the envs from vectorizing."""
+    a = x if x < bound else bound
+    return a if a > -bound else -bound
+
+
+def _clip(a: np.ndarray, bound: float) -> np.ndarray:
+    """:func:`clip_action` of every element of ``a``."""
+    a = np.where(a < bound, a, bound)
+    return np.where(a > -bound, a, -bound)
 
 
 def _finite(name, x) -> np.ndarray:
@@ -40,7 +56,7 @@ def scale_action(action, torque_limit: float, voltage_limit: float, ideal: bool 
     if a.ndim == 0 or a.shape[-1] not in (1, 2):
         raise ValueError(f"action must have a last axis of size 2 (torque, voltage) or 1 (voltage), got {a.shape}")
     bound = action_bound(ideal)
-    a = np.clip(a, -bound, bound)
+    a = _clip(a, bound)
     volt = np.asarray(a[..., -1] * float(voltage_limit))
     torque = np.asarray(a[..., 0] * float(torque_limit)) if a.shape[-1] == 2 else np.zeros_like(volt)
     return torque, volt

@@ -16,25 +16,18 @@ from typing import Any
 from ..physics import SliderCrankModel, SliderCrankParams, substeps
 from ..physics.params import unexpected_keywords_message
 from .observation import KINDS, ObservationLayout
+from .tasks import CONSTANT_SPEED, DEFAULT_WEIGHTS, V0, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH
 
-V0 = "SliderCrank-v0"
-CONSTANT_SPEED = "SliderCrankConstantSpeed-v0"
+__all__ = ["V0", "CONSTANT_SPEED", "TASK_IDS", "DEFAULT_WEIGHTS", "W_FAIL_PER_LENGTH", "W_SCALE_PER_LENGTH",
+           "env_config", "make_layout", "task_id", "substeps_for"]
+
 TASK_IDS = (V0, CONSTANT_SPEED)
 
 #: Default episode: 5 s, 500 control periods of 10 ms (the registered time limit).
 EPISODE_SECONDS = 5.0
 DEFAULT_EPISODE_STEPS = 500
-#: Vibration scale w_scale = l / 15 (20 mm on the paper's rod, about the open-loop peak at 0.4 ω1).
-W_SCALE_PER_LENGTH = 1.0 / 15.0
-#: Failure bound |w(l/2)| > l / 10 (30 mm): the end of small-deflection theory.
-W_FAIL_PER_LENGTH = 0.1
 #: A crank turning more than this per RK4 sub-step (rad) is no longer resolved: diverged.
 MAX_ANGLE_PER_SUBSTEP = 1.0
-
-DEFAULT_WEIGHTS = {
-    V0: {"vibration": 1.0, "tracking": 3.0, "effort": 0.05, "rate": 0.05},
-    CONSTANT_SPEED: {"vibration": 1.0, "effort": 0.05, "rate": 0.05},
-}
 
 DEFAULTS: dict[str, Any] = {
     "params": None,
@@ -205,14 +198,13 @@ def speed_range(cfg: Mapping[str, Any], omega_1: float) -> tuple[float, float]:
 
 
 def substeps_for(cfg: Mapping[str, Any], nominal: SliderCrankParams) -> int:
-    """RK4 sub-steps per control period: omega_max h <= 0.3 over the randomization range
-    (MODEL.md, physics ``substeps``) and at most 0.15 rad of crank turn per sub-step at
-    the highest reference speed (the forcing has harmonics at ω and 2ω)."""
+    """RK4 sub-steps per control period: the physics' rule (:func:`~slidercrank_env.physics.substeps`)
+    at the highest reference speed, for every corner of the randomization range."""
     dt = cfg["dt"]
     ranges = [cfg["randomize"].get(k, [1.0, 1.0]) for k in _OMEGA_AXIS]
+    omega_hi = speed_range(cfg, nominal.omega_1)[1]
     n_sub = 1
     for corner in itertools.product(*ranges):
         p = nominal.replace(**{k: getattr(nominal, k) * f for k, f in zip(_OMEGA_AXIS, corner)})
-        n_sub = max(n_sub, substeps(SliderCrankModel(p), dt))
-    omega_hi = speed_range(cfg, nominal.omega_1)[1]
-    return max(n_sub, math.ceil(omega_hi * dt / 0.15 - 1e-9))
+        n_sub = max(n_sub, substeps(SliderCrankModel(p), dt, crank_speed=omega_hi))
+    return n_sub

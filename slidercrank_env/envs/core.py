@@ -4,32 +4,19 @@
 batch of one, the vector env a batch of ``num_envs``, so both run the same code and
 consume their random generator identically. A control step is ONE compiled call,
 :func:`step_kernel` (arena, action): clip and scale the actions, pass them through the
-delay line, advance the physics (``physics.kernels.rk4_steps``, the project's only
-dynamics), then per env the checks, reward terms and observation; with autoreset (the
-vector envs) the envs that ended in the previous step are reset in the same call, from
-random draws the core has written into the arena. No Python or numpy work per env. The
-single env calls :func:`step_one`, the same functions compiled for a batch of the constant
-size 1 (straight-line code instead of loops over the batch).
+delay line, advance the physics (``physics.kernels.rk4_run``, the project's only
+dynamics), then per env the divergence checks, the task's reward terms, reward and
+failure (:mod:`.tasks`) and the observation; with autoreset (the vector envs) the envs
+that ended in the previous step are reset in the same call, from random draws the core
+has written into the arena. No Python or numpy work per env. The single env calls
+:func:`step_one`, the same functions compiled for a batch of the constant size 1
+(straight-line code instead of loops over the batch).
 
-Memory layout. The arena ``A`` (float64) starts with a header (``H_*``: counts and the
-offsets of the sections), then holds, each at a multiple of 64 bytes: the configuration ``C``
-(indices ``C_*``, then the measured-channel indices, their observation bounds and the
-packed observation spec), ``W``, ``Bo``, the env index list ``pending``, the float32
-observations, the packed parameters ``PS``/``PM``, the reset draws, the actuator limits
-and the steady-orbit table. :func:`arena_views` cuts them out, compiled in the kernels
-and as plain numpy in the core, so both see the same layout. ``W`` (rows x B,
-state-major) holds per env, by row:
-
-- ``0 .. 2N-1``: the physical state ``[theta, q_1..q_n, theta_dot, q_dot_1..q_dot_n]``
-  (what ``physics.advance`` integrates in place);
-- ``2N + O_*``: the step's outputs (torque, voltage, w_mid, t, omega_ref, reward and
-  its four terms), contiguous so that an info dict is one copy;
-- then inputs and memory: motor torque input, step count, actuator limits, cos and
-  sin of theta (computed once per step for the observation, reused as the start of the
-  next step's integration), previous command, the delay line and (with observation
-  noise) this step's standard normals.
-
-``Bo`` (bool, 5 x B) holds terminated, truncated, saturated, diverged, failure.
+The arena's layout has names (:mod:`.arena`): the header ``A[H.<field>]``, the
+configuration ``C[CFG.<field>]``, the envs' table ``W[r.<quantity>, b]`` (``r`` =
+:func:`arena_rows`) and the flags ``Bo[FLAG.<flag>, b]``. :func:`arena_views` cuts the
+sections out, compiled in the kernels and as plain numpy in the core, so both see the
+same layout.
 """
 
 from __future__ import annotations
@@ -42,44 +29,22 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
-from ..physics import SliderCrankModel, SliderCrankParams
+from ..physics import SliderCrankModel, SliderCrankParams, _numba
 from ..physics import kernels as K
 from ..physics.model import pack
-from . import actions, observation, starting
-from .actions import action_bound
-from .config import (
-    EPISODE_SECONDS,
-    MAX_ANGLE_PER_SUBSTEP,
-    W_FAIL_PER_LENGTH,
-    W_SCALE_PER_LENGTH,
-    layout_of,
-    nominal_params,
-    speed_range,
-    substeps_for,
-)
+from . import actions, arena, observation, starting, tasks
+from .actions import action_bound, clip_action
+from .arena import CFG, CONFIG_SIZE, FLAG, FLAGS, HEADER, H, python_rows, rows_of
+from .config import EPISODE_SECONDS, MAX_ANGLE_PER_SUBSTEP, layout_of, nominal_params, speed_range, substeps_for
 from .observation import OBS_LIMIT, encode_columns
 from .starting import SteadyOrbits, orbit_state
+from .tasks import REWARD_TERMS, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH, Task, failure, reward, reward_terms
+
+N_TERMS = len(REWARD_TERMS)
 
 JIT = dict(cache=True, error_model="numpy", nogil=True)
 INLINE = dict(JIT, inline="always")
 
-# output rows, offsets from 2N
-O_TORQUE, O_VOLTAGE, O_WMID, O_T, O_OMREF, O_REWARD, O_VIB, O_TRACK, O_EFFORT, O_RATE = range(10)
-N_OUT = 10
-# memory rows, offsets from 2N + N_OUT
-M_TAU, M_STEPS, M_TLIM, M_VLIM, M_COS, M_SIN, M_PREV = range(7)
-# bool rows
-B_TERM, B_TRUNC, B_SAT, B_DIV, B_FAIL = range(5)
-N_BOOL = 5
-# configuration vector
-(C_DT, C_NSUB, C_PRESCRIBED, C_BOUND, C_NACT, C_NMODES, C_DELAY, C_POS, C_HORIZON, C_WSCALE, C_WFAIL,
- C_WV, C_WT, C_WE, C_WR, C_CFAIL, C_NOISE, C_MAX_SPEED, C_QMAX, C_QDMAX, C_NMEAS,
- C_PENALTY_STEPS, C_ORBIT_LO, C_ORBIT_HI, C_AUTORESET, C_AT_SPEED, C_SIGMA, C_OMEGA_A, C_OMEGA_B) = range(29)
-C_FIXED = 29
-# arena header: float64 slots holding counts and the offsets (in float64 words) of the sections
-(H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE, H_NPEND, H_U_ROWS, H_NOISE_ROWS, H_T0, H_T1, H_T2,
- H_NC, H_C, H_W, H_BO, H_PENDING, H_OBS, H_PS, H_PM, H_U, H_Q1, H_RNOISE, H_LIMITS, H_TABLE) = range(24)
-H_SIZE = 24
 TWO_PI = 2 * math.pi
 
 
@@ -88,7 +53,7 @@ def _dependency_stamp() -> int:
     this file, so the stamp, held in the kernels' closure, keys their cache entries and a
     change of the physics kernels forces a recompile instead of running stale code."""
     digest = hashlib.sha256()
-    for module in (K, observation, actions, starting):
+    for module in (K, _numba, observation, actions, starting, arena, tasks):
         try:
             digest.update(Path(module.__file__).read_bytes())
         except (OSError, TypeError):  # no source file (e.g. a zip install): numba cannot cache anyway
@@ -97,67 +62,62 @@ def _dependency_stamp() -> int:
 
 
 @njit(**INLINE)
-def _command(W, Bo, C, action, b0, b1, base):
-    """Clip the actions of the envs b0 <= b < b1, pass them through the delay line, set
-    torque and voltage inputs, and write the effort and rate terms (computed on the
-    clipped command). One pass per action channel with a branch-free body, so that the
-    loops over the envs vectorize (the per-env sums keep the channel order)."""
-    n_act = int(C[C_NACT])
-    bound = C[C_BOUND]
-    mem = base + N_OUT
-    delay = int(C[C_DELAY])
-    ring = mem + M_PREV + n_act + int(C[C_POS]) * n_act
+def _command(W, Bo, C, r, action, b0, b1):
+    """Clip the actions of the envs b0 <= b < b1 into ``r.action`` (keeping the step
+    before's in ``r.action_before``), pass them through the delay line and set the torque
+    and voltage inputs. One pass per action channel with a branch-free body, so that the
+    loops over the envs vectorize."""
+    n_act = int(C[CFG.n_actions])
+    bound = C[CFG.action_bound]
+    delay = int(C[CFG.delay])
+    ring = r.delay_line + int(C[CFG.delay_pos]) * n_act
     for b in range(b0, b1):
-        W[mem + M_TAU, b] = 0.0
-        W[base + O_EFFORT, b] = 0.0
-        W[base + O_RATE, b] = 0.0
-        Bo[B_SAT, b] = False
+        W[r.tau, b] = 0.0
+        Bo[FLAG.saturated, b] = False
     for j in range(n_act):
         last = j == n_act - 1
-        out = base + O_VOLTAGE if last else mem + M_TAU
-        lim = mem + (M_VLIM if last else M_TLIM)
+        out = r.voltage if last else r.tau
+        lim = r.voltage_limit if last else r.torque_limit
         for b in range(b0, b1):
-            x = action[b * n_act + j]
-            # clip by selects (x is finite, checked before): min/max compile to branches
-            a = x if x < bound else bound
-            a = a if a > -bound else -bound
-            Bo[B_SAT, b] = Bo[B_SAT, b] | (x > bound) | (x < -bound)
-            d = 0.5 * (a - W[mem + M_PREV + j, b])
-            W[base + O_EFFORT, b] += a * a
-            W[base + O_RATE, b] += d * d
-            W[mem + M_PREV + j, b] = a
+            x = action[b * n_act + j]  # finite: checked before
+            a = clip_action(x, bound)
+            Bo[FLAG.saturated, b] = Bo[FLAG.saturated, b] | (x > bound) | (x < -bound)
+            W[r.action_before + j, b] = W[r.action + j, b]
+            W[r.action + j, b] = a
         if delay > 0:
             for b in range(b0, b1):
                 applied = W[ring + j, b]
-                W[ring + j, b] = W[mem + M_PREV + j, b]
+                W[ring + j, b] = W[r.action + j, b]
                 W[out, b] = applied * W[lim, b]
         else:
             for b in range(b0, b1):
-                W[out, b] = W[mem + M_PREV + j, b] * W[lim, b]
-    for b in range(b0, b1):
-        W[base + O_EFFORT, b] /= n_act
-        W[base + O_RATE, b] /= n_act
+                W[out, b] = W[r.action + j, b] * W[lim, b]
 
 
 @njit(**INLINE)
-def _observe(W, C, obs, cols, base):
+def _observe(W, C, r, obs, cols):
     """Encode the observations of the envs ``cols`` (plus noise on the measured
     channels, clipped to the observation bounds) into their rows of ``obs``."""
-    n_act = int(C[C_NACT])
-    prev = base + N_OUT + M_PREV
-    n_meas = int(C[C_NMEAS])
-    encode_columns(obs, W, cols, base + N_OUT + M_COS, base + O_OMREF, prev, n_act, C, C_FIXED + 2 * n_meas)
-    sigma = C[C_NOISE]
+    n_act = int(C[CFG.n_actions])
+    n_meas = int(C[CFG.n_measured])
+    encode_columns(obs, W, cols, r.cos, r.omega_ref, r.action, n_act, C, CONFIG_SIZE + 2 * n_meas)
+    sigma = C[CFG.obs_noise]
     if sigma > 0.0:
-        noise = prev + n_act * (1 + int(C[C_DELAY]))
         for m in range(n_meas):
-            i = int(C[C_FIXED + m])
-            hi = C[C_FIXED + n_meas + m]
+            i = int(C[CONFIG_SIZE + m])
+            hi = C[CONFIG_SIZE + n_meas + m]
             for k in range(cols.shape[0]):
                 b = cols[k]
-                v = obs[b, i] + sigma * W[noise + m, b]
+                v = obs[b, i] + sigma * W[r.noise + m, b]
                 v = v if v < hi else hi  # selects, not min/max (branches)
                 obs[b, i] = v if v > -hi else -hi
+
+
+@njit(**INLINE)
+def arena_rows(C):
+    """The :class:`~.arena.Rows` of ``W`` for the configuration vector ``C``."""
+    n_noise = int(C[CFG.n_measured]) if C[CFG.obs_noise] > 0.0 else 0
+    return rows_of(int(C[CFG.n_modes]), int(C[CFG.n_actions]), int(C[CFG.delay]), n_noise)
 
 
 @njit(**INLINE)
@@ -170,58 +130,61 @@ def _midspan(W, PM, b, n):
 
 
 @njit(**INLINE)
-def _evaluate(W, Bo, C, pm, n, base, b0, b1, cols, nan_acc):
-    """After the physics, for the envs b0 <= b < b1: step count and time, the failure and
-    divergence checks, reward terms, reward and truncation. Writes the indices of the envs
-    that did not diverge (whose observation is to be updated) into ``cols``; returns their
-    number. Row by row over the envs (``nan_acc`` (>= b1 - b0,) is scratch), so that the
-    loops vectorize; the configuration is read into locals once (W and C could alias)."""
-    N = n + 1
-    dt, w_scale, w_fail = C[C_DT], C[C_WSCALE], C[C_WFAIL]
-    max_speed, q_max, qd_max = C[C_MAX_SPEED], C[C_QMAX], C[C_QDMAX]
-    w_v, w_t, w_e, w_r = C[C_WV], C[C_WT], C[C_WE], C[C_WR]
-    c_fail, k_pen, horizon = C[C_CFAIL], C[C_PENALTY_STEPS], C[C_HORIZON]
-    tracking = C[C_PRESCRIBED] == 0.0
-    r_steps = base + N_OUT + M_STEPS
-    r_mid = base + O_WMID
-    r_cos = base + N_OUT + M_COS
+def task_of(C):
+    """The :class:`~slidercrank_env.envs.tasks.Task` of the configuration vector ``C``."""
+    w = CFG.weights
+    return Task(tracking=C[CFG.prescribed] == 0.0, n_actions=int(C[CFG.n_actions]), w_scale=C[CFG.w_scale],
+                w_fail=C[CFG.w_fail], c_fail=C[CFG.c_fail], penalty_steps=C[CFG.penalty_steps],
+                weights=K.fixed_tuple(C[w:w + N_TERMS], N_TERMS))
+
+
+@njit(**INLINE)
+def _diverged(W, Bo, C, r, n, b0, b1, nan_acc):
+    """Flag the envs b0 <= b < b1 whose state is not finite or out of the model's range
+    (``nan_acc`` (>= b1 - b0,) is left 0 where the state is finite, NaN where not)."""
+    max_speed, q_max, qd_max = C[CFG.max_speed], C[CFG.q_max], C[CFG.q_dot_max]
     for b in range(b0, b1):
-        steps = W[r_steps, b] + 1.0
-        W[r_steps, b] = steps
-        W[base + O_T, b] = steps * dt
         nan_acc[b - b0] = 0.0
-        W[r_mid, b] = 0.0
-    K.cos_sin(W, W[r_cos:r_cos + 2], b0, b1)
-    for i in range(2 * N):  # 0 where the state is finite, NaN where not
+    for i in range(2 * (n + 1)):  # 0 where the state is finite, NaN where not
         for b in range(b0, b1):
             nan_acc[b - b0] += 0.0 * W[i, b]
     for b in range(b0, b1):
-        Bo[B_DIV, b] = (nan_acc[b - b0] != 0.0) | (abs(W[N, b]) > max_speed)
+        Bo[FLAG.diverged, b] = (nan_acc[b - b0] != 0.0) | (abs(W[r.theta_dot, b]) > max_speed)
     for i in range(n):
         for b in range(b0, b1):
-            Bo[B_DIV, b] = Bo[B_DIV, b] | (abs(W[1 + i, b]) > q_max) | (abs(W[N + 1 + i, b]) > qd_max)
-    _midspans(W, pm, n, r_mid, b0, b1)
+            Bo[FLAG.diverged, b] = (Bo[FLAG.diverged, b] | (abs(W[r.q + i, b]) > q_max)
+                                    | (abs(W[r.q_dot + i, b]) > qd_max))
+
+
+@njit(**INLINE)
+def _evaluate(W, Bo, C, r, pm, n, b0, b1, cols, nan_acc):
+    """After the physics, for the envs b0 <= b < b1: step count and time, the divergence and
+    failure checks, reward terms, reward (:mod:`.tasks`) and truncation. Writes the indices
+    of the envs that did not diverge (whose observation is to be updated) into ``cols``;
+    returns their number. Row by row over the envs, so that the loops vectorize; the
+    configuration is read into locals once (W and C could alias)."""
+    task = task_of(C)
+    dt, horizon = C[CFG.dt], C[CFG.horizon]
     for b in range(b0, b1):
-        steps = W[r_steps, b]
-        w_mid = W[r_mid, b]
-        vib = (w_mid / w_scale) ** 2
-        om = W[base + O_OMREF, b]
-        track = abs(W[N, b] - om) / om if tracking else 0.0
-        W[base + O_VIB, b] = vib
-        W[base + O_TRACK, b] = track
-        absurd = Bo[B_DIV, b]
-        failure = (nan_acc[b - b0] == 0.0) & (abs(w_mid) > w_fail)
-        left = k_pen - steps + 1.0
-        penalty = -c_fail * (left if left > 1.0 else 1.0)
-        cost = -(w_v * vib + w_t * track + w_e * W[base + O_EFFORT, b] + w_r * W[base + O_RATE, b])
-        W[base + O_REWARD, b] = penalty if absurd | failure else cost
-        Bo[B_FAIL, b] = failure
-        Bo[B_TERM, b] = absurd | failure
-        Bo[B_TRUNC, b] = (horizon > 0.0) & (steps >= horizon)
+        steps = W[r.steps, b] + 1.0
+        W[r.steps, b] = steps
+        W[r.t, b] = steps * dt
+        W[r.w_mid, b] = 0.0
+    K.cos_sin(W, W[r.cos:r.sin + 1], b0, b1)
+    _diverged(W, Bo, C, r, n, b0, b1, nan_acc)
+    _midspans(W, pm, n, r.w_mid, b0, b1)
+    reward_terms(W, r, task, b0, b1)
+    for b in range(b0, b1):
+        failed = (nan_acc[b - b0] == 0.0) & failure(W[r.w_mid, b], task)
+        ended = Bo[FLAG.diverged, b] | failed
+        W[r.reward, b] = reward(W, r, task, b, ended)
+        Bo[FLAG.failure, b] = failed
+        Bo[FLAG.terminated, b] = ended
+        Bo[FLAG.truncated, b] = (horizon > 0.0) & (W[r.steps, b] >= horizon)
     m = 0
     for b in range(b0, b1):
         cols[m] = b
-        m += 0 if Bo[B_DIV, b] else 1
+        m += 0 if Bo[FLAG.diverged, b] else 1
     return m
 
 
@@ -268,20 +231,20 @@ def _words(count: int, per_word: int) -> int:
 @njit(**INLINE)
 def arena_views(A, B, copies):
     """The arrays of a :class:`BatchCore` arena ``A`` of B envs and ``copies`` parameter sets
-    (the header's ``H_B``, ``H_COPIES``): config ``C``, state-major ``W``, flags ``Bo``, the env
+    (the header's ``H.num_envs``, ``H.copies``): config ``C``, state-major ``W``, flags ``Bo``, the env
     index list ``pending``, observations ``obs`` and the packed parameters ``PS``, ``PM``, as
     views of ``A``. Compiled into the kernels (the one-env kernel passes the constants 1, 1,
     so that the compiler drops the loops over the batch); the core calls the same function
     uncompiled (:func:`numpy_views`) for its numpy views."""
-    n, rows, size = int(A[H_NMODES]), int(A[H_ROWS]), int(A[H_OBS_SIZE])
+    n, rows, size = int(A[H.n_modes]), int(A[H.rows]), int(A[H.obs_size])
     f8 = np.float64
-    C = K.carve(A, int(A[H_C]), (int(A[H_NC]),), f8)
-    W = K.carve(A, int(A[H_W]), (rows, B), f8)
-    Bo = K.carve(A, int(A[H_BO]), (N_BOOL, B), np.bool_)
-    pending = K.carve(A, int(A[H_PENDING]), (B,), np.int64)
-    obs = K.carve(A, int(A[H_OBS]), (B, size), np.float32)
-    PS = K.carve(A, int(A[H_PS]), (K.PS_SIZE, copies), f8)
-    PM = K.carve(A, int(A[H_PM]), (n, K.PM_SIZE, copies), f8)
+    C = K.carve(A, int(A[H.config]), (int(A[H.config_size]),), f8)
+    W = K.carve(A, int(A[H.W]), (rows, B), f8)
+    Bo = K.carve(A, int(A[H.flags]), (len(FLAGS), B), np.bool_)
+    pending = K.carve(A, int(A[H.pending]), (B,), np.int64)
+    obs = K.carve(A, int(A[H.obs]), (B, size), np.float32)
+    PS = K.carve(A, int(A[H.ps]), (K.PS_SIZE, copies), f8)
+    PM = K.carve(A, int(A[H.pm]), (n, K.PM_SIZE, copies), f8)
     return C, W, Bo, pending, obs, PS, PM
 
 
@@ -292,7 +255,7 @@ def _uncompiled(function):
 
 def numpy_views(A: np.ndarray) -> tuple[np.ndarray, ...]:
     """:func:`arena_views` of ``A`` as numpy arrays (the function run uncompiled)."""
-    return _uncompiled(arena_views)(A, int(A[H_B]), int(A[H_COPIES]))
+    return _uncompiled(arena_views)(A, int(A[H.num_envs]), int(A[H.copies]))
 
 
 @njit(**INLINE)
@@ -300,13 +263,13 @@ def reset_views(A, k):
     """The reset inputs of an arena for ``k`` envs: uniforms ``u`` (rows x k), mode-1
     normals ``q1`` (k), first-noise normals (noise rows x k), actuator limits (2 x copies)
     and the steady-orbit table."""
-    copies, u_rows, noise_rows = int(A[H_COPIES]), int(A[H_U_ROWS]), int(A[H_NOISE_ROWS])
+    copies, u_rows, noise_rows = int(A[H.copies]), int(A[H.u_rows]), int(A[H.noise_rows])
     f8 = np.float64
-    u = K.carve(A, int(A[H_U]), (u_rows, k), f8)
-    q1 = K.carve(A, int(A[H_Q1]), (k,), f8)
-    noise = K.carve(A, int(A[H_RNOISE]), (noise_rows, k), f8)
-    limits = K.carve(A, int(A[H_LIMITS]), (2, copies), f8)
-    table = K.carve(A, int(A[H_TABLE]), (int(A[H_T0]), int(A[H_T1]), int(A[H_T2])), f8)
+    u = K.carve(A, int(A[H.u]), (u_rows, k), f8)
+    q1 = K.carve(A, int(A[H.q1]), (k,), f8)
+    noise = K.carve(A, int(A[H.reset_noise]), (noise_rows, k), f8)
+    limits = K.carve(A, int(A[H.limits]), (2, copies), f8)
+    table = K.carve(A, int(A[H.table]), (int(A[H.table_0]), int(A[H.table_1]), int(A[H.table_2])), f8)
     return u, q1, noise, limits, table
 
 
@@ -315,27 +278,28 @@ def _step_envs(W, Bo, C, ps, pm, action, obs):
     """Command, physics, checks, reward and observation of every env, block by block
     (``ps``, ``pm``: :func:`_batch_params`)."""
     B = W.shape[1]
-    n = int(C[C_NMODES])
-    base = 2 * (n + 1)
+    n = int(C[CFG.n_modes])
+    r = arena_rows(C)
+    base = r.torque  # the state's rows end there
     Y = W[:base]
-    cs0 = W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1]
-    tau = W[base + N_OUT + M_TAU]
-    volt = W[base + O_VOLTAGE]
-    torque = W[base + O_TORQUE]
-    dt = C[C_DT]
-    n_sub = int(C[C_NSUB])
-    prescribed = C[C_PRESCRIBED] != 0.0
+    cs0 = W[r.cos:r.sin + 1]
+    tau = W[r.tau]
+    volt = W[r.voltage]
+    torque = W[r.torque]
+    dt = C[CFG.dt]
+    n_sub = int(C[CFG.n_substeps])
+    prescribed = C[CFG.prescribed] != 0.0
     cols = K.stack_empty((min(B, K.BLOCK),), np.int64)
     nan_acc = K.stack_empty((min(B, K.BLOCK),), np.float64)
     work = K.scratch(base, K.scratch_columns(base, B))
     for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
         b1 = min(b0 + K.BLOCK, B)
-        _command(W, Bo, C, action, b0, b1, base)
+        _command(W, Bo, C, r, action, b0, b1)
         _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, work)
-        m = _evaluate(W, Bo, C, pm, n, base, b0, b1, cols, nan_acc)
-        _observe(W, C, obs, cols[:m], base)
-    if C[C_DELAY] > 0.0:
-        C[C_POS] = (C[C_POS] + 1.0) % C[C_DELAY]
+        m = _evaluate(W, Bo, C, r, pm, n, b0, b1, cols, nan_acc)
+        _observe(W, C, r, obs, cols[:m])
+    if C[CFG.delay] > 0.0:
+        C[CFG.delay_pos] = (C[CFG.delay_pos] + 1.0) % C[CFG.delay]
 
 
 @njit(**INLINE)
@@ -344,41 +308,38 @@ def _reset_envs(A, W, Bo, C, PM, obs, index):
     crank angle 2 pi u[0]; with two rows of u the speed omega_a + omega_b u[1], else omega_a;
     the mode-1 deflection sigma q1 (added to the steady orbit with "at_speed") and the first
     observation noise."""
-    n = int(C[C_NMODES])
-    N = n + 1
-    base = 2 * N
-    n_act = int(C[C_NACT])
-    noise_row = base + N_OUT + M_PREV + n_act * (1 + int(C[C_DELAY]))
-    w_lo, w_hi = C[C_ORBIT_LO], C[C_ORBIT_HI]
-    at_speed = C[C_AT_SPEED] != 0.0
-    sigma, omega_a, omega_b = C[C_SIGMA], C[C_OMEGA_A], C[C_OMEGA_B]
+    n = int(C[CFG.n_modes])
+    r = arena_rows(C)
+    w_lo, w_hi = C[CFG.orbit_lo], C[CFG.orbit_hi]
+    at_speed = C[CFG.at_speed] != 0.0
+    sigma, omega_a, omega_b = C[CFG.sigma], C[CFG.omega_a], C[CFG.omega_b]
     u, q1, noise, limits, table = reset_views(A, index.shape[0])
     steady = np.empty(2 * n)
     for j in range(index.shape[0]):
         b = index[j]
         theta0 = TWO_PI * u[0, j]
         omega = omega_a + omega_b * u[1, j] if u.shape[0] > 1 else omega_a
-        for r in range(noise_row):
-            W[r, b] = 0.0
-        for r in range(Bo.shape[0]):
-            Bo[r, b] = False
-        W[0, b] = theta0
+        for row in range(r.noise):
+            W[row, b] = 0.0
+        for row in range(Bo.shape[0]):
+            Bo[row, b] = False
+        W[r.theta, b] = theta0
         if at_speed:
-            W[N, b] = omega
+            W[r.theta_dot, b] = omega
             orbit_state(table, w_lo, w_hi, omega, theta0, steady)
             for i in range(n):
-                W[1 + i, b] = steady[i]
-                W[N + 1 + i, b] = steady[n + i]
-        W[1, b] += sigma * q1[j]
-        W[base + O_OMREF, b] = omega
+                W[r.q + i, b] = steady[i]
+                W[r.q_dot + i, b] = steady[n + i]
+        W[r.q, b] += sigma * q1[j]
+        W[r.omega_ref, b] = omega
         p = b if limits.shape[1] > 1 else 0
-        W[base + N_OUT + M_TLIM, b] = limits[0, p]
-        W[base + N_OUT + M_VLIM, b] = limits[1, p]
+        W[r.torque_limit, b] = limits[0, p]
+        W[r.voltage_limit, b] = limits[1, p]
         for m in range(noise.shape[0]):
-            W[noise_row + m, b] = noise[m, j]
-        W[base + O_WMID, b] = _midspan(W, PM, b, n)
-        K.cos_sin(W, W[base + N_OUT + M_COS:base + N_OUT + M_SIN + 1], b, b + 1)
-    _observe(W, C, obs, index, base)
+            W[r.noise + m, b] = noise[m, j]
+        W[r.w_mid, b] = _midspan(W, PM, b, n)
+        K.cos_sin(W, W[r.cos:r.sin + 1], b, b + 1)
+    _observe(W, C, r, obs, index)
 
 
 @njit(**INLINE)
@@ -389,16 +350,16 @@ def _close(A, Bo, C, pending):
     k = 0
     for b in range(Bo.shape[1]):
         pending[k] = b
-        k += Bo[B_TERM, b] | Bo[B_TRUNC, b]
-    A[H_NPEND] = k if C[C_AUTORESET] != 0.0 else 0
+        k += Bo[FLAG.terminated, b] | Bo[FLAG.truncated, b]
+    A[H.n_pending] = k if C[CFG.autoreset] != 0.0 else 0
     return k
 
 
 def _build_array_kernels(stamp: int):
     # step_arrays and reset_arrays are separate compiled functions, not inlined, on purpose:
     # there the arena's sections arrive as array arguments. Inlined into the kernels, where
-    # LLVM sees them all derived from one buffer, it cannot keep them apart, a third of the
-    # loops stay scalar and a step at N = 64 or 1024 takes 1.6-1.8x as long (measured).
+    # LLVM sees them all derived from one buffer, it cannot keep them apart and many of the
+    # loops over the envs stay scalar.
     @njit(**JIT)
     def step_arrays(W, Bo, C, ps, pm, action, obs):
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
@@ -426,7 +387,7 @@ def _build_step_kernels(stamp: int, per_env: bool):
     @njit(**JIT)
     def step_kernel(A, action):
         """One control step of the arena ``A`` of a :class:`BatchCore`: first every env is
-        stepped, unless all are pending; then the pending envs (``pending[:A[H_NPEND]]``,
+        stepped, unless all are pending; then the pending envs (``pending[:A[H.n_pending]]``,
         with their reset inputs drawn into ``A``) start new episodes instead. Returns -1
         (nothing changed) if an action is not finite, -2 if ``action`` has the wrong size,
         else the number k of envs that terminated or truncated, listed in ``pending[:k]``."""
@@ -436,11 +397,11 @@ def _build_step_kernels(stamp: int, per_env: bool):
                 return -1
         # borrowed from the caller, so views without refcounting are safe (see K.unmanaged)
         A, action = K.unmanaged(A), K.unmanaged(action)
-        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H_B]), int(A[H_COPIES]))
+        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H.num_envs]), int(A[H.copies]))
         B = W.shape[1]
-        if action.shape[0] != B * int(C[C_NACT]):
+        if action.shape[0] != B * int(C[CFG.n_actions]):
             return -2
-        n_pending = int(A[H_NPEND])
+        n_pending = int(A[H.n_pending])
         if n_pending < B:
             ps, pm = _batch_params(PS, PM, per_env)
             _step_arrays(W, Bo, C, ps, pm, action, obs)
@@ -460,12 +421,12 @@ def _build_step_kernels(stamp: int, per_env: bool):
                 return np.nan
         A, action = K.unmanaged(A), K.unmanaged(action)
         C, W, Bo, pending, obs, PS, PM = arena_views(A, 1, 1)
-        if action.shape[0] != int(C[C_NACT]):
+        if action.shape[0] != int(C[CFG.n_actions]):
             return np.nan
         ps, pm = _batch_params(PS, PM, per_env)
         _step_envs(W, Bo, C, ps, pm, action, obs)
         _close(A, Bo, C, pending)
-        return W[2 * (int(C[C_NMODES]) + 1) + O_REWARD, 0]
+        return W[arena_rows(C).reward, 0]
 
     return step_kernel, step_one
 
@@ -473,13 +434,13 @@ def _build_step_kernels(stamp: int, per_env: bool):
 def _build_reset_kernel(stamp: int):
     @njit(**JIT)
     def reset_kernel(A):
-        """Start episodes in the envs ``pending[:A[H_NPEND]]`` from the reset inputs drawn into
+        """Start episodes in the envs ``pending[:A[H.n_pending]]`` from the reset inputs drawn into
         the arena ``A``. Returns the number k of envs (of all) still terminated or truncated,
         listed in ``pending[:k]``."""
         stamp  # noqa: B018
         A = K.unmanaged(A)
-        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H_B]), int(A[H_COPIES]))
-        _reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H_NPEND])])
+        C, W, Bo, pending, obs, PS, PM = arena_views(A, int(A[H.num_envs]), int(A[H.copies]))
+        _reset_arrays(A, W, Bo, C, PM, obs, pending[:int(A[H.n_pending])])
         return _close(A, Bo, C, pending)
 
     return reset_kernel
@@ -532,8 +493,8 @@ class BatchCore:
     Every array the kernels read or write is a view of one float64 arena ``A`` (header,
     config ``C``, state ``W``, flags ``Bo``, env index list ``pending``, observations
     ``obs``, parameters ``PS``/``PM``, reset inputs, limits, orbit table), so that a step
-    is one compiled call with two array arguments: each array argument costs numba about
-    85 ns of unboxing, more than the physics of a small batch.
+    is one compiled call with two array arguments: each array argument costs numba an
+    unboxing, which for a small batch is more than its physics.
     """
 
     def __init__(self, config: dict, prescribed: bool, num_envs: int, horizon: int | None,
@@ -551,11 +512,10 @@ class BatchCore:
         self.n_sub = substeps_for(config, self.params)
         p, lay = self.params, self.layout
         self.n, self.n_act, self.delay = p.n_modes, lay.n_actions, config["action_delay"]
-        self.base = 2 * (self.n + 1)
-        self.mem = self.base + N_OUT
         self.measured = lay.measured
         self.noise_rows = len(self.measured) if config["obs_noise"] > 0 else 0
-        self.noise_row = self.mem + M_PREV + self.n_act * (1 + self.delay)
+        self.rows = python_rows(self.n, self.n_act, self.delay, self.noise_rows)
+        self.base = self.rows.torque  # rows of the physical state
         self.randomize = config["randomize"]
         self.per_env = bool(self.randomize)  # one parameter set per env (step_kernels)
         self.factors = np.ones((B, len(self.randomize)))
@@ -573,21 +533,21 @@ class BatchCore:
         B, copies = self.num_envs, (self.num_envs if self.randomize else 1)
         table = self.orbits.table if self.orbits is not None else np.zeros((1, 1, 2 * self.n))
         C = self._config_vector(horizon)
-        rows, size = self.noise_row + self.noise_rows, self.layout.size
+        rows, size = self.rows.end, self.layout.size
         u_rows = 1 if self._omega_range is None else 2
-        sizes = {H_C: len(C), H_W: rows * B, H_BO: _words(N_BOOL * B, 8), H_PENDING: B, H_OBS: _words(B * size, 2),
-                 H_PS: copies * K.PS_SIZE, H_PM: copies * self.n * K.PM_SIZE, H_U: u_rows * B, H_Q1: B,
-                 H_RNOISE: self.noise_rows * B, H_LIMITS: 2 * copies, H_TABLE: table.size}
-        header = np.zeros(H_SIZE)
-        header[[H_B, H_NMODES, H_COPIES, H_ROWS, H_OBS_SIZE]] = B, self.n, copies, rows, size
-        header[[H_U_ROWS, H_NOISE_ROWS, H_NC]] = u_rows, self.noise_rows, len(C)
-        header[[H_T0, H_T1, H_T2]] = table.shape
-        offset = _words(H_SIZE, 8) * 8
+        sizes = {H.config: len(C), H.W: rows * B, H.flags: _words(len(FLAGS) * B, 8), H.pending: B, H.obs: _words(B * size, 2),
+                 H.ps: copies * K.PS_SIZE, H.pm: copies * self.n * K.PM_SIZE, H.u: u_rows * B, H.q1: B,
+                 H.reset_noise: self.noise_rows * B, H.limits: 2 * copies, H.table: table.size}
+        header = np.zeros(len(HEADER))
+        header[[H.num_envs, H.n_modes, H.copies, H.rows, H.obs_size]] = B, self.n, copies, rows, size
+        header[[H.u_rows, H.noise_rows, H.config_size]] = u_rows, self.noise_rows, len(C)
+        header[[H.table_0, H.table_1, H.table_2]] = table.shape
+        offset = _words(len(HEADER), 8) * 8
         for slot, size_words in sizes.items():
             header[slot] = offset
             offset += _words(size_words, 8) * 8
         A = np.zeros(offset)
-        A[:H_SIZE] = header
+        A[:len(HEADER)] = header
         C_, _, _, _, _, PS, PM = numpy_views(A)
         C_[:] = C
         ps, pm = self.model.packed
@@ -602,7 +562,7 @@ class BatchCore:
         self.C, self.W, self.Bo, self.pending, self.obs, self.PS, self.PM = numpy_views(self.A)
         self.limits = _uncompiled(reset_views)(self.A, 0)[3]
         self.outputs = self.W[:self.info_rows]
-        self._noise = self.W[self.noise_row:]
+        self._noise = self.W[self.rows.noise:]
         self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._step_kernel = step_kernels(self.per_env)[0]
 
@@ -615,8 +575,8 @@ class BatchCore:
         ``view.tobytes()`` is a snapshot of a step's outputs in one copy."""
         if self.num_envs != 1:
             raise ValueError("output_bytes is for a batch of one env")
-        w0, bo0 = int(self.A[H_W]), int(self.A[H_BO])
-        return memoryview(self.A.view(np.uint8)[8 * w0:8 * bo0 + N_BOOL]), 8 * (bo0 - w0)
+        w0, bo0 = int(self.A[H.W]), int(self.A[H.flags])
+        return memoryview(self.A.view(np.uint8)[8 * w0:8 * bo0 + len(FLAGS)]), 8 * (bo0 - w0)
 
     def _reset_inputs(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Views of the arena's reset draws for k envs, (u, q1, noise) as :func:`reset_views`
@@ -637,28 +597,28 @@ class BatchCore:
         cfg, p, lay = self.config, self.params, self.layout
         w = cfg["reward_weights"]
         w_scale, w_fail = W_SCALE_PER_LENGTH * p.l, W_FAIL_PER_LENGTH * p.l
-        c = np.zeros(C_FIXED)
-        c[C_DT], c[C_NSUB], c[C_PRESCRIBED] = self.dt, self.n_sub, float(self.prescribed)
-        c[C_BOUND], c[C_NACT], c[C_NMODES] = action_bound(cfg["ideal_actuators"]), self.n_act, self.n
-        c[C_DELAY], c[C_POS] = self.delay, 0.0
-        c[C_WSCALE], c[C_WFAIL] = w_scale, w_fail
-        c[C_WV], c[C_WT], c[C_WE], c[C_WR] = w["vibration"], w.get("tracking", 0.0), w["effort"], w["rate"]
-        c[C_CFAIL] = self.worst_step_cost
-        c[C_PENALTY_STEPS] = self.penalty_steps
-        c[C_NOISE] = cfg["obs_noise"]
-        c[C_MAX_SPEED] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
-        c[C_QMAX], c[C_QDMAX] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
-        c[C_NMEAS] = len(self.measured)
-        c[C_AUTORESET], c[C_AT_SPEED] = float(self.autoreset), float(self.orbits is not None)
+        c = np.zeros(CONFIG_SIZE)
+        c[CFG.dt], c[CFG.n_substeps], c[CFG.prescribed] = self.dt, self.n_sub, float(self.prescribed)
+        c[CFG.action_bound], c[CFG.n_actions], c[CFG.n_modes] = action_bound(cfg["ideal_actuators"]), self.n_act, self.n
+        c[CFG.delay], c[CFG.delay_pos] = self.delay, 0.0
+        c[CFG.w_scale], c[CFG.w_fail] = w_scale, w_fail
+        c[CFG.weights:CFG.weights + N_TERMS] = [w.get(name, 0.0) for name in REWARD_TERMS]
+        c[CFG.c_fail] = self.worst_step_cost
+        c[CFG.penalty_steps] = self.penalty_steps
+        c[CFG.obs_noise] = cfg["obs_noise"]
+        c[CFG.max_speed] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
+        c[CFG.q_max], c[CFG.q_dot_max] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
+        c[CFG.n_measured] = len(self.measured)
+        c[CFG.autoreset], c[CFG.at_speed] = float(self.autoreset), float(self.orbits is not None)
         if self.orbits is not None:
-            c[C_ORBIT_LO], c[C_ORBIT_HI] = self.orbits.speed_span
-        c[C_SIGMA] = float(cfg["initial_deflection"])
+            c[CFG.orbit_lo], c[CFG.orbit_hi] = self.orbits.speed_span
+        c[CFG.sigma] = float(cfg["initial_deflection"])
         w1 = p.omega_1
         if self._omega_range is None:
-            c[C_OMEGA_A], c[C_OMEGA_B] = cfg["omega_ref"] * w1, 0.0
+            c[CFG.omega_a], c[CFG.omega_b] = cfg["omega_ref"] * w1, 0.0
         else:
             lo, hi = self._omega_range
-            c[C_OMEGA_A], c[C_OMEGA_B] = lo, hi - lo
+            c[CFG.omega_a], c[CFG.omega_b] = lo, hi - lo
         high = lay.bounds(cfg["obs_noise"], cfg["ideal_actuators"])[1].astype(np.float64)
         c = np.concatenate([c, self.measured.astype(np.float64), high[self.measured], lay.packed])
         self._c_horizon(c, horizon)
@@ -666,11 +626,9 @@ class BatchCore:
 
     @property
     def worst_step_cost(self) -> float:
-        """Cost of a step at the worst value of each term short of failure: vibration
-        (w_fail/w_scale)² = 2.25, tracking 1 (crank stopped), effort 1, rate 1."""
-        w = self.config["reward_weights"]
-        return (w["vibration"] * (W_FAIL_PER_LENGTH / W_SCALE_PER_LENGTH) ** 2 + w.get("tracking", 0.0)
-                + w["effort"] + w["rate"])
+        """c_fail: the cost of a step at the worst value of each term short of failure
+        (:func:`~slidercrank_env.envs.tasks.worst_step_cost`)."""
+        return tasks.worst_step_cost(self.config["reward_weights"])
 
     @property
     def penalty_steps(self) -> int:
@@ -682,7 +640,7 @@ class BatchCore:
         if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
                                     or horizon < 1):
             raise ValueError(f"max_episode_steps must be a positive integer or None, got {horizon!r}")
-        c[C_HORIZON] = 0.0 if horizon is None else float(horizon)
+        c[CFG.horizon] = 0.0 if horizon is None else float(horizon)
 
     # ----- reset ---------------------------------------------------------------
     def reset(self, index: np.ndarray, rng: np.random.Generator) -> int:
@@ -690,7 +648,7 @@ class BatchCore:
         of envs (of all) still terminated or truncated (with autoreset, reset in the next step)."""
         k = len(index)
         self.pending[:k] = index
-        self.A[H_NPEND] = k
+        self.A[H.n_pending] = k
         self._draw_reset_inputs(k, rng)
         ended = reset_kernel(self.A)
         if self.autoreset:
@@ -761,7 +719,8 @@ class BatchCore:
     # ----- views -----------------------------------------------------------------
     @property
     def info_rows(self) -> int:
-        return self.base + N_OUT
+        """Rows of ``W`` an info reads: the physical state and the step's outputs."""
+        return self.rows.memory
 
     def state(self, b: int = 0) -> np.ndarray:
         """Physical state y of env b (copy), SI."""

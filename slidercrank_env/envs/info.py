@@ -5,9 +5,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from .tasks import REWARD_TERMS
+
 INFO_KEYS = ("theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
              "diverged", "failure", "omega_ref")
-TERM_KEYS = ("vibration", "tracking", "effort", "rate")
+TERM_KEYS = REWARD_TERMS
 _MISSING = object()
 
 

@@ -5,7 +5,7 @@ Two kinds of observation, both with the crank angle as (cos θ, sin θ):
 - ``"state"``: the full state, each channel divided by its natural scale (crank length
   ``r`` for deflections, ``ω1`` for rates).
 - ``"sensors"``: only what hardware measures: the crank encoder (angle and speed) and a
-  strain gauge at mid-span, ``strain = (t_b/2) w''(l/2)`` (MODEL.md §1-2), scaled by
+  strain gauge at mid-span, ``strain = (t_b/2) w''(l/2)`` (docs/model.md §2-4), scaled by
   ``(t_b/2) (π/l)² r``, the strain of mode 1 at ``q_1 = r``; with one mode the scaled
   strain is ``-q_1/r``.
 
@@ -162,7 +162,7 @@ class ObservationLayout:
 
     @property
     def packed(self) -> np.ndarray:
-        """Float64 spec read by :func:`encode_into`."""
+        """Float64 spec read by :func:`encode_columns`."""
         head = [KINDS.index(self.kind), float(self.prescribed), self.n_modes, self.r, self.omega_1]
         return np.concatenate([np.array(head, dtype=np.float64), self.strain_coefficients])
 

@@ -25,7 +25,7 @@ _NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"}
 def rod_points(model: SliderCrankModel, y: np.ndarray, exaggeration: float = 1.0,
                n_points: int = 61) -> tuple[np.ndarray, np.ndarray]:
     """(points (n_points, 2) [m], x (n_points,) [m]): the deflected rod centre line
-    R(x) = A + x e1 + w(x) e2 (MODEL.md §1), with w scaled by ``exaggeration``."""
+    R(x) = A + x e1 + w(x) e2 (docs/model.md §3), with w scaled by ``exaggeration``."""
     p = model.params
     xi = np.asarray(y, dtype=np.float64)[:p.n_modes + 1]
     theta = xi[0]
@@ -90,13 +90,10 @@ def render_frame(model: SliderCrankModel, y, *, torque: float = 0.0, voltage: fl
 
 def frame_of_core(core, b: int = 0, **kwargs) -> np.ndarray:
     """Frame of env ``b`` of a :class:`~slidercrank_env.envs.core.BatchCore`."""
-    from .core import O_OMREF, O_T, O_TORQUE, O_VOLTAGE
-
-    W, base = core.W, core.base
+    W, r = core.W, core.rows
     model = core.model if not core.randomize else SliderCrankModel(core.episode_params(b))
-    return render_frame(model, W[:base, b], torque=float(W[base + O_TORQUE, b]),
-                        voltage=float(W[base + O_VOLTAGE, b]), t=float(W[base + O_T, b]),
-                        omega_ref=float(W[base + O_OMREF, b]), **kwargs)
+    return render_frame(model, W[:r.torque, b], torque=float(W[r.torque, b]), voltage=float(W[r.voltage, b]),
+                        t=float(W[r.t, b]), omega_ref=float(W[r.omega_ref, b]), **kwargs)
 
 
 class HumanViewer:

@@ -11,29 +11,12 @@ from gymnasium import spaces
 
 from ..physics import SliderCrankParams
 from .actions import action_bound
+from .arena import FLAG, FLAGS
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
-from .core import (
-    B_DIV,
-    B_FAIL,
-    B_SAT,
-    B_TERM,
-    N_BOOL,
-    O_EFFORT,
-    O_OMREF,
-    O_RATE,
-    O_T,
-    O_TORQUE,
-    O_TRACK,
-    O_VIB,
-    O_VOLTAGE,
-    O_WMID,
-    BatchCore,
-    raise_bad_action,
-    step_kernels,
-    step_one_f32,
-)
+from .core import BatchCore, raise_bad_action, step_kernels, step_one_f32
 from .info import INFO_KEYS, LazyInfo, lazy_info
+from .tasks import REWARD_TERMS
 
 _F32 = np.dtype(np.float32)
 _FLOATS = (_F32, np.dtype(np.float64))
@@ -71,18 +54,19 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
     def _bind_views(self) -> None:
         """Views into the core's arrays read by ``step`` (rebuilt after unpickling)."""
         core = self._core
-        n, base = core.n, core.base
+        r = core.rows
         self._outputs, self._flags_byte = core.output_bytes()
-        self._terminated_byte, self._diverged_byte = self._flags_byte + B_TERM, self._flags_byte + B_DIV
+        self._terminated_byte = self._flags_byte + FLAG.terminated
+        self._diverged_byte = self._flags_byte + FLAG.diverged
         self._obs = core.obs[0]
-        self._q_rows, self._q_dot_rows = slice(1, n + 1), slice(n + 2, base)
+        self._q_rows, self._q_dot_rows = slice(r.q, r.theta_dot), slice(r.q_dot, r.torque)
         self._arena = core.A
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
         self._step_f32, self._step_one = step_one_f32(core.per_env), step_kernels(core.per_env)[1]
         self._build_entries = self._entries
-        self._pick = itemgetter(0, n + 1, *(base + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_VIB, O_TRACK,
-                                                                O_EFFORT, O_RATE, O_OMREF)))
+        self._pick = itemgetter(r.theta, r.theta_dot, r.w_mid, r.t, r.torque, r.voltage, r.omega_ref,
+                                *range(r.terms, r.terms + len(REWARD_TERMS)))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -104,7 +88,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
     @property
     def omega_ref(self) -> float:
         """Reference (SliderCrank-v0) or prescribed (constant-speed) crank speed of the episode [rad/s]."""
-        return float(self._core.W[self._core.base + O_OMREF, 0])
+        return float(self._core.W[self._core.rows.omega_ref, 0])
 
     @property
     def state(self) -> np.ndarray:
@@ -141,7 +125,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         if self._human:
             self.render()
         out = self._outputs.tobytes()
-        info = _new_info(LazyInfo)  # lazy_info(...) inlined: a call costs 3 % of this step
+        info = _new_info(LazyInfo)  # lazy_info(...) inlined: a call is a visible part of this step
         _set_entry(info, "diverged", out[self._diverged_byte] == 1)
         info._src = (_LAZY_KEYS, self._build_entries, out)
         return self._obs.copy(), reward, out[self._terminated_byte] == 1, False, info
@@ -153,13 +137,13 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
     def _entries(self, out: bytes) -> dict:
         """The info entries from a step's snapshot ``out``: output column, then flags."""
         v = np.frombuffer(out, np.float64, count=self._core.info_rows)
-        f = out[self._flags_byte:self._flags_byte + N_BOOL]
-        theta, theta_dot, w_mid, t, torque, voltage, vib, track, effort, rate, omega_ref = self._pick(v.tolist())
+        f = out[self._flags_byte:self._flags_byte + len(FLAGS)]
+        theta, theta_dot, w_mid, t, torque, voltage, omega_ref, *terms = self._pick(v.tolist())
         return {
             "theta": theta, "theta_dot": theta_dot, "q": v[self._q_rows].copy(), "q_dot": v[self._q_dot_rows].copy(),
-            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[B_SAT] == 1,
-            "reward_terms": {"vibration": vib, "tracking": track, "effort": effort, "rate": rate},
-            "diverged": f[B_DIV] == 1, "failure": f[B_FAIL] == 1, "omega_ref": omega_ref,
+            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[FLAG.saturated] == 1,
+            "reward_terms": dict(zip(REWARD_TERMS, terms)),
+            "diverged": f[FLAG.diverged] == 1, "failure": f[FLAG.failure] == 1, "omega_ref": omega_ref,
         }
 
     def render(self):
@@ -192,19 +176,19 @@ class SliderCrankEnv(_SliderCrankBase):
     from the crank's motion. The task: run the crank at a reference speed ω_ref (default
     0.4 ω1, ω1 the rod's first natural frequency) while suppressing the rod's vibration,
     with a torque-limited motor and a voltage-limited piezo actuator. Physical model,
-    parameters and the seed paper's corrections: ``MODEL.md`` (docs/model.md).
+    parameters and the seed paper's corrections: docs/model.md.
 
     ## Dynamics
 
     Coordinates ξ = [θ, q_1..q_n]: crank angle and the amplitudes of ``n`` pinned-pinned
-    bending modes, w(x, t) = Σ q_i(t) sin(iπx/l). Lagrange's equations (MODEL.md §3)
+    bending modes, w(x, t) = Σ q_i(t) sin(iπx/l). Lagrange's equations (docs/model.md §5)
 
         M(ξ) ξ̈ + h(ξ, ξ̇) = [τ − c_θ θ̇,  c_V V (φ_i'(x2) − φ_i'(x1)) − 2 ζ_i ω_i m_i q̇_i]
 
     with motor torque τ and piezo voltage V held constant over each control period
     (zero-order hold, dt = 10 ms) and integrated by classical RK4 with enough sub-steps
     that ω_max h <= 0.3 (one for the default one-mode paper rod). Optional fidelity: the
-    rod's axial load (MODEL.md §4), ``params={"axial_load": True}``.
+    rod's axial load (docs/model.md §7), ``params={"axial_load": True}``.
 
     ## Action Space
 
@@ -366,11 +350,11 @@ class SliderCrankConstantSpeedEnv(_SliderCrankBase):
     The flexible slider-crank of ``SliderCrank-v0`` with the crank speed prescribed: the
     crank turns at a constant ω (default 0.4 ω1) whatever the rod does (an ideal speed
     controller; the paper's §3.4, §4.2), and the only action is the piezo voltage. The
-    task: suppress the rod's vibration. Physical model: ``MODEL.md`` (docs/model.md).
+    task: suppress the rod's vibration. Physical model: docs/model.md.
 
     ## Dynamics
 
-    θ(t) = θ0 + ω t is imposed and only the modal rows of M(ξ) ξ̈ + h = Q (MODEL.md §3)
+    θ(t) = θ0 + ω t is imposed and only the modal rows of M(ξ) ξ̈ + h = Q (docs/model.md §5)
     are integrated; for one mode and g = 0 this is the damped Hill equation
 
         q̈ + 2ζ ω1 q̇ + (ω1² − ω² p²) q = ω² F(θ) + c_V V (φ'(x2) − φ'(x1)) / m_1,

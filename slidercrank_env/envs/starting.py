@@ -1,7 +1,7 @@
 """Starting states "at speed": the rod on its steady forced vibration at constant crank speed.
 
 A crank that has been running at a constant speed ω carries the rod on a periodic
-orbit q*(θ), q̇*(θ) (the steady response of the prescribed-speed model, MODEL.md §3).
+orbit q*(θ), q̇*(θ) (the steady response of the prescribed-speed model, docs/model.md §6).
 Starting there, rather than undeflected, removes the start-up transient (which at
 0.4 ω1 overshoots the steady 18.5 mm peak to 24 mm). :class:`SteadyOrbits` computes the
 orbit once per env construction on a grid of speeds and crank angles and interpolates

@@ -12,26 +12,10 @@ from gymnasium.vector.utils import batch_space
 
 from ..physics import SliderCrankParams
 from .actions import action_bound
+from .arena import FLAG
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, V0, env_config
-from .core import (
-    B_DIV,
-    B_FAIL,
-    B_SAT,
-    B_TERM,
-    B_TRUNC,
-    O_EFFORT,
-    O_OMREF,
-    O_RATE,
-    O_REWARD,
-    O_T,
-    O_TORQUE,
-    O_TRACK,
-    O_VIB,
-    O_VOLTAGE,
-    O_WMID,
-    BatchCore,
-)
+from .core import BatchCore
 from .info import INFO_KEYS, TERM_KEYS, lazy_info
 from .single import check_render_mode
 
@@ -67,23 +51,23 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._terms_template = dict.fromkeys(TERM_KEYS)
         self._terms_template.update(dict.fromkeys(["_" + k for k in TERM_KEYS], every))
         self._started = False
-        n, b = core.n, core.base
-        self._reward_row = b + O_REWARD
-        self._q_rows, self._q_dot_rows = slice(1, n + 1), slice(n + 2, b)
-        self._pick_values = itemgetter(0, n + 1, *(b + o for o in (O_WMID, O_T, O_TORQUE, O_VOLTAGE, O_OMREF, O_VIB,
-                                                                   O_TRACK, O_EFFORT, O_RATE)))
-        self._pick_flags = itemgetter(B_SAT, B_DIV, B_FAIL)
+        r = core.rows
+        self._reward_row = r.reward
+        self._q_rows, self._q_dot_rows = slice(r.q, r.theta_dot), slice(r.q_dot, r.torque)
+        self._pick_values = itemgetter(r.theta, r.theta_dot, r.w_mid, r.t, r.torque, r.voltage, r.omega_ref)
+        self._terms_rows = slice(r.terms, r.terms + len(TERM_KEYS))
+        self._pick_flags = itemgetter(FLAG.saturated, FLAG.diverged, FLAG.failure)
 
     # ----- contract attributes -----------------------------------------------------
     @property
     def omega_ref(self) -> np.ndarray:
         """Reference / prescribed crank speed of each env's episode [rad/s], shape (num_envs,)."""
-        return self._core.W[self._core.base + O_OMREF].copy()
+        return self._core.W[self._core.rows.omega_ref].copy()
 
     @property
     def states(self) -> np.ndarray:
         """Physical states, shape (num_envs, 2N), SI (a copy)."""
-        return self._core.W[:self._core.base].T.copy()
+        return self._core.W[:self._core.rows.torque].T.copy()
 
     def episode_params(self, index: int) -> SliderCrankParams:
         return self._core.episode_params(index)
@@ -121,12 +105,12 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         core = self._core
         core.step(a.ravel(), self._np_random)
         values, flags = core.outputs.copy(), core.Bo.copy()
-        return (core.obs.copy(), values[self._reward_row], flags[B_TERM], flags[B_TRUNC],
+        return (core.obs.copy(), values[self._reward_row], flags[FLAG.terminated], flags[FLAG.truncated],
                 self._lazy_info(values, flags))
 
     def _lazy_info(self, values: np.ndarray, flags: np.ndarray):
         """The info of a step from fresh copies of the core's output rows and flags."""
-        return lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[B_DIV])
+        return lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[FLAG.diverged])
 
     def _info(self, outputs: tuple[np.ndarray, np.ndarray]) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
@@ -134,9 +118,10 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         copies ``outputs = (v, f)`` of the core's output rows and flags (the entries of the
         step's :class:`~slidercrank_env.envs.info.LazyInfo`)."""
         v, f = outputs
-        theta, theta_dot, w_mid, t, torque, voltage, omega_ref, vib, track, effort, rate = self._pick_values(v)
+        theta, theta_dot, w_mid, t, torque, voltage, omega_ref = self._pick_values(v)
         terms = self._terms_template.copy()  # masks in place; assigning keeps the key order
-        terms["vibration"], terms["tracking"], terms["effort"], terms["rate"] = vib, track, effort, rate
+        for name, row in zip(TERM_KEYS, v[self._terms_rows]):
+            terms[name] = row
         info = self._info_template.copy()
         info["theta"], info["theta_dot"] = theta, theta_dot
         info["q"], info["q_dot"] = v[self._q_rows].T, v[self._q_dot_rows].T
