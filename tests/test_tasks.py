@@ -63,7 +63,7 @@ def test_declarations_drive_the_weights_and_the_failure_cost():
     assert set(env_config("SliderCrankConstantSpeed-v0")["reward_weights"]) == set(tasks.REWARD_TERMS) - {"tracking"}
     assert tasks.worst_step_cost(tasks.DEFAULT_WEIGHTS["SliderCrank-v0"]) == pytest.approx(5.35)
     assert tasks.worst_step_cost(tasks.DEFAULT_WEIGHTS["SliderCrankConstantSpeed-v0"]) == pytest.approx(2.35)
-    assert tasks.TERM == tuple(range(len(tasks.REWARD_TERMS)))
+    assert [tasks.TERM[name] for name in tasks.REWARD_TERMS] == list(range(len(tasks.REWARD_TERMS)))
 
 
 def test_the_recipe_adds_a_reward_term_by_editing_tasks_py_only(tmp_path):

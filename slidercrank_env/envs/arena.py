@@ -13,13 +13,15 @@ read by the compiled kernels and the Python side alike:
 - :data:`FLAG`: the rows of ``Bo``, the boolean table (terminated, truncated, ...).
 
 Kernels write ``W[r.w_mid, b]``, ``C[CFG.dt]``, ``Bo[FLAG.failure, b]``; ``CFG``, ``FLAG`` and
-``H`` are constant named tuples of slot numbers (compile-time constants), ``r`` the
-:class:`Rows` of the arena's sizes.
+``H`` are integer enums of the slot numbers (compile-time constants; numba drops stores
+through a refcount-free view indexed by a constant named tuple's field, not by an enum's),
+``r`` the :class:`Rows` of the arena's sizes.
 """
 
 from __future__ import annotations
 
 from collections import namedtuple
+from enum import IntEnum
 
 from numba import njit
 
@@ -30,25 +32,22 @@ INLINE = dict(cache=True, error_model="numpy", nogil=True, inline="always")
 HEADER = ("num_envs", "n_modes", "copies", "rows", "obs_size", "n_pending", "u_rows", "noise_rows", "table_0",
           "table_1", "table_2", "config_size", "config", "W", "flags", "pending", "obs", "ps", "pm", "u", "q1",
           "reset_noise", "limits", "table")
-Header = namedtuple("Header", HEADER)
 #: Word of each header field.
-H = Header(*range(len(HEADER)))
+H = IntEnum("H", [(name, i) for i, name in enumerate(HEADER)])
 
 CONFIG = ("dt", "n_substeps", "prescribed", "action_bound", "n_actions", "n_modes", "delay", "delay_pos", "horizon",
           "w_scale", "w_fail", "c_fail", "obs_noise", "max_speed", "q_max", "q_dot_max", "n_measured",
           "penalty_steps", "orbit_lo", "orbit_hi", "autoreset", "at_speed", "sigma", "omega_a", "omega_b",
           "weights")
-Config = namedtuple("Config", CONFIG)
 #: Slot of each configuration field; ``weights`` is the first of one slot per reward term.
-CFG = Config(*range(len(CONFIG)))
+CFG = IntEnum("CFG", [(name, i) for i, name in enumerate(CONFIG)])
 #: Slots of the fixed part of the configuration vector (then: measured channels, their
 #: observation bounds, the packed observation spec).
 CONFIG_SIZE = len(CONFIG) - 1 + len(REWARD_TERMS)
 
 FLAGS = ("terminated", "truncated", "saturated", "diverged", "failure")
-Flags = namedtuple("Flags", FLAGS)
 #: Row of each flag in ``Bo``.
-FLAG = Flags(*range(len(FLAGS)))
+FLAG = IntEnum("FLAG", [(name, i) for i, name in enumerate(FLAGS)])
 
 OUTPUTS = ("torque", "voltage", "w_mid", "t", "omega_ref", "reward")
 #: Rows of a step's outputs after the physical state: OUTPUTS, then one per reward term.

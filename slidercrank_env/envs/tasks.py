@@ -22,6 +22,7 @@ number and K the steps of a default episode.
 from __future__ import annotations
 
 from collections import namedtuple
+from enum import IntEnum
 
 from numba import njit
 
@@ -30,9 +31,8 @@ CONSTANT_SPEED = "SliderCrankConstantSpeed-v0"
 
 #: The reward terms, in the order of their output rows and of ``info["reward_terms"]``.
 REWARD_TERMS = ("vibration", "tracking", "effort", "rate")
-Terms = namedtuple("Terms", REWARD_TERMS)
 #: Offset of each term's row from ``r.terms``.
-TERM = Terms(*range(len(REWARD_TERMS)))
+TERM = IntEnum("TERM", [(name, i) for i, name in enumerate(REWARD_TERMS)])
 
 #: Default weight of each term per task; a task's valid ``reward_weights`` keys.
 DEFAULT_WEIGHTS = {
