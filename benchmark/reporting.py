@@ -53,12 +53,13 @@ def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = t
 
 #: The columns of the per-task tables (names of :data:`~slidercrank_env.evaluation.METRICS`).
 HEADLINE_METRICS = ("rms_w_mm", "gap_pct", "peak_w_mm", "speed_err_pct", "saturation", "chattering", "return",
-                    "failed", "decision_us")
+                    "failed", "decision_us", "fallbacks")
 
 #: Short column labels of the per-task tables.
 LABELS = {"rms_w_mm": "RMS w(l/2) [mm]", "gap_pct": "gap to optimum [%]", "peak_w_mm": "peak w(l/2) [mm]",
           "speed_err_pct": "speed error [%]", "saturation": "saturated", "chattering": "chattering",
-          "return": "return", "failed": "failed", "decision_us": "decision cost [us]"}
+          "return": "return", "failed": "failed", "decision_us": "decision cost [us]",
+          "fallbacks": "solver fallbacks"}
 
 GAP_NOTE = ("Gap to optimum (gap_pct): % above the `optimum` oracle's RMS w(l/2) on the same episodes (the exact floor under the "
             "real voltage limit, constant-speed task only; n/a where it does not apply); decision cost (decision_us): mean wall "

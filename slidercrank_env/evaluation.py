@@ -47,6 +47,9 @@ Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
   calls over the episode (``time.perf_counter`` around each call) [microseconds]; an
   oracle's planning, done in its first call, counts, and so does any one-time cost paid
   inside ``predict`` (a numba compilation on a cold cache).
+* ``fallbacks``: decisions of the episode at which the policy's solver failed and it
+  applied its fallback (a policy that reports them has ``fallback_count(state)``, as the
+  ``mpc`` baseline does); 0 for the others.
 * ``gap_pct``: the optimality gap, 100 (rms_w / rms_w of the ``optimum`` on the same
   episode - 1) [%]. It needs the optimum's evaluation of the same seeds:
   :func:`add_optimality_gaps` fills it in; NaN until then (and where no optimum applies).
@@ -80,6 +83,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "return": ("1", "episode return"),
     "failed": ("1", "terminated early (failure/divergence)"),
     "decision_us": ("us", "mean wall time per decision (predict call)"),
+    "fallbacks": ("1", "decisions where the solver failed (fallback plan)"),
     "gap_pct": ("%", "RMS w above the optimum's, same episodes"),
 }
 
@@ -122,6 +126,7 @@ class Trajectory:
     terminated: bool
     truncated: bool
     decision_seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fallbacks: int = 0
 
     @property
     def length(self) -> int:
@@ -248,6 +253,8 @@ def rollout(policy, env, seed: int, deterministic: bool = True) -> Trajectory:
         actions.append(action)
     tr = _trajectory(seed, rows, rewards, actions, bool(terminated), bool(truncated))
     tr.decision_seconds = np.asarray(seconds)
+    count = getattr(policy, "fallback_count", None)
+    tr.fallbacks = int(count(state)) if callable(count) and state is not None else 0
     return tr
 
 
@@ -331,6 +338,7 @@ def episode_metrics(tr: Trajectory, scale: MetricScale) -> dict[str, float]:
         "return": float(np.sum(tr.reward)),
         "failed": float(tr.terminated),
         "decision_us": float(1e6 * np.mean(tr.decision_seconds)) if tr.decision_seconds.size else math.nan,
+        "fallbacks": float(tr.fallbacks),
         "gap_pct": math.nan,
     }
 

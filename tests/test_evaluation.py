@@ -311,3 +311,24 @@ def test_compare_gives_an_agent_on_its_own_episodes_its_gap():
     E.add_optimality_gaps([delayed] + floors)
     assert all(m["gap_pct"] > 0 for m in delayed.metrics)
     assert compare.hidden_floors([E.evaluate(Constant([0.0, 0.1]), V0, SHORT, seeds=[1])], [1], progress=False) == []
+
+
+def test_solver_fallbacks_are_counted_per_episode():
+    """A policy that reports fallbacks (fallback_count(state)) gets them as a metric; others 0."""
+
+    class Counting:
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            count = 0 if state is None else state + 1
+            return np.zeros(1, np.float32), count
+
+        def fallback_count(self, state):
+            return state // 4                      # every fourth decision "failed"
+
+    class Plain(Counting):
+        fallback_count = None
+
+    kwargs = {"max_episode_steps": 20}
+    counted = E.evaluate(Counting(), "SliderCrankConstantSpeed-v0", kwargs, seeds=[1, 2])
+    assert [m["fallbacks"] for m in counted.metrics] == [19 // 4, 19 // 4]
+    plain = E.evaluate(Plain(), "SliderCrankConstantSpeed-v0", kwargs, seeds=[1])
+    assert plain.metrics[0]["fallbacks"] == 0 and "fallbacks" in E.METRICS
