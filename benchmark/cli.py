@@ -1,7 +1,9 @@
 """``slidercrank``: the command line. The top layer: it imports its sub-commands lazily,
 so ``slidercrank bench`` never loads torch and ``import slidercrank_env`` never loads this.
 
-Each sub-command lives in a module exposing ``configure_parser(parser)`` and ``run(args)``.
+Each sub-command lives in a module exposing ``configure_parser(parser)`` and ``run(args)``;
+a ``ValueError`` from ``run`` (bad input, naming the parameter) is printed as
+``slidercrank COMMAND: error: ...`` with exit status 2, for every sub-command alike.
 """
 
 from __future__ import annotations
@@ -44,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     selected = argv[0] if argv and argv[0] in COMMANDS else None
     args = build_parser(selected).parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:  # bad input names itself (the parameter); a traceback would bury that
+        print(f"slidercrank {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

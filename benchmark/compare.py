@@ -37,11 +37,13 @@ from pathlib import Path
 
 from agents.policy import shipped_agents
 
-from .evaluate import ENV_IDS, _json_arg, add_protocol_args, agent_run, is_agent_spec, load_policy, short_id
+from .evaluate import ENV_IDS, _json_arg, add_protocol_args, is_agent_spec, load_policy, short_id
 
 
 def _agent_meta(spec: str) -> dict:
-    meta_path = agent_run(spec) / "meta.json"
+    from agents.policy import find_model_dir
+
+    meta_path = find_model_dir(spec) / "meta.json"
     if not meta_path.is_file():
         raise ValueError(f"policies: no meta.json beside {spec} (needs env_id, algo, env_kwargs)")
     meta = json.loads(meta_path.read_text())
@@ -100,17 +102,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
-    try:
-        return _run(args)
-    except ValueError as err:
-        print(f"slidercrank compare: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run the sub-command (bad input raises ValueError; the CLI reports it with status 2)."""
     from slidercrank_env import evaluation as E
-
 
     actuators = ["real", "ideal"] if args.actuators == "both" else [args.actuators]
     jobs = plan(args.policies, list(args.envs), actuators, _json_arg(args.env_kwargs, "--env-kwargs"))
@@ -223,9 +216,9 @@ def _write(evaluations, out: Path, seeds: list[int]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="slidercrank compare")
-    configure_parser(parser)
-    return run(parser.parse_args(argv))
+    from .cli import main as cli
+
+    return cli(["compare", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

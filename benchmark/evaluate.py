@@ -35,14 +35,6 @@ def is_agent_spec(spec: str) -> bool:
     return spec.endswith(".zip") or (p.is_dir() and ((p / "model.zip").is_file() or bool(seed_runs(p))))
 
 
-def agent_run(spec: str) -> Path:
-    """The run folder of an agent spec: the .zip's folder, the run folder, or the median seed
-    of a folder of seed runs (:func:`agents.policy.find_model_dir`)."""
-    from agents.policy import find_model_dir
-
-    return find_model_dir(spec)
-
-
 def default_env(spec: str) -> str:
     """The task a baseline was designed for (SMC and the optimum: constant speed), else SliderCrank-v0."""
     return "SliderCrankConstantSpeed-v0" if spec.startswith("smc") or spec == "optimum" else "SliderCrank-v0"
@@ -58,11 +50,11 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
     come from its ``meta.json`` unless given (``env_kwargs`` update them; with
     ``own_kwargs=False`` they replace them)."""
     if is_agent_spec(spec):
-        from agents.policy import load_agent
+        from agents.policy import find_model_dir, load_agent
 
         if options:
             raise ValueError("options: controller options apply to baselines, not to trained agents")
-        folder = agent_run(spec)
+        folder = find_model_dir(spec)
         if not (folder / "model.zip").is_file() or not (folder / "meta.json").is_file():
             raise ValueError(f"policy: {spec} needs model.zip and meta.json (env_id, algo, env_kwargs) in {folder}")
         agent = load_agent(spec)
@@ -119,15 +111,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
-    try:
-        return _run(args)
-    except ValueError as err:
-        print(f"slidercrank evaluate: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run the sub-command (bad input raises ValueError; the CLI reports it with status 2)."""
     from slidercrank_env import evaluation as E
 
     from . import reporting as R
@@ -175,9 +159,9 @@ def _add_gap(ev, env_id: str, env_kwargs: dict, seeds: list[int], progress: bool
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="slidercrank evaluate")
-    configure_parser(parser)
-    return run(parser.parse_args(argv))
+    from .cli import main as cli
+
+    return cli(["evaluate", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

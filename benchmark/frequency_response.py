@@ -415,15 +415,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
-    try:
-        return _run(args)
-    except ValueError as err:
-        print(f"slidercrank frequency-response: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run the sub-command (bad input raises ValueError; the CLI reports it with status 2)."""
     env_id = task_id(args.env)
     env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
     ratios = default_speeds() if args.speeds is None else parse_speeds(args.speeds)
@@ -484,9 +476,9 @@ def summary_text(curves: list[Curve]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="slidercrank frequency-response")
-    configure_parser(parser)
-    return run(parser.parse_args(argv))
+    from .cli import main as cli
+
+    return cli(["frequency-response", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

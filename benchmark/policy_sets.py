@@ -23,6 +23,8 @@ import numpy as np
 
 from slidercrank_env.envs.config import task_id
 
+from .evaluate import is_agent_spec
+
 #: Oracles: they read the true episode (state, drawn parameters) instead of planning on a
 #: nominal model; a sweep takes them only where it says so (``select(oracles=...)``).
 ORACLES = ("optimum",)
@@ -35,14 +37,6 @@ def task_kwargs(env_kwargs: dict | None) -> dict:
     return {k: v for k, v in dict(env_kwargs or {}).items() if k not in DISTRIBUTION_KEYS}
 
 
-def is_agent_folder(path: str | Path) -> bool:
-    """A run folder (model.zip) or a folder of seed runs."""
-    from agents.policy import seed_runs
-
-    p = Path(path)
-    return (p / "model.zip").is_file() or bool(seed_runs(p))
-
-
 def agent_run(folder: str | Path) -> tuple[Path, str]:
     """(run folder to evaluate, how it was chosen) for an agent spec: a run folder itself,
     or the median seed of a folder of seed runs (:func:`agents.policy.shipped_run`)."""
@@ -53,11 +47,6 @@ def agent_run(folder: str | Path) -> tuple[Path, str]:
         p = p.parent
     run = shipped_run(p)
     return run, "run folder" if run == p else "median seed"
-
-
-def _agent_folders(root: Path | None = None) -> list[Path]:
-    base = Path(root) if root is not None else Path(__file__).resolve().parent.parent / "agents" / "trained"
-    return sorted(p for p in base.glob("*") if is_agent_folder(p))
 
 
 @dataclass
@@ -119,12 +108,14 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
     entries: list[PolicyEntry] = []
     explicit = specs is not None
     if specs is None:
-        specs = applicable + [str(p) for p in _agent_folders(agents_root)]
+        from agents.policy import shipped_agents
+
+        specs = applicable + [str(p) for p in shipped_agents(agents_root)]
     for spec in specs:
         if spec in ORACLES and (oracles == "never" or not explicit):
             notices.append(f"{spec}: an oracle (reads the true episode), not run as a policy here")
             continue
-        if spec.endswith(".zip") or is_agent_folder(spec):
+        if is_agent_spec(spec):
             entry = _agent_entry(spec, env_id, common, explicit)
             if entry is not None:
                 entries.append(entry)

@@ -287,15 +287,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the sub-command; bad input (a ValueError naming it) exits with status 2."""
-    try:
-        return _run(args)
-    except ValueError as err:
-        print(f"slidercrank robustness: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run the sub-command (bad input raises ValueError; the CLI reports it with status 2)."""
     from tqdm.auto import tqdm
 
     from slidercrank_env import evaluation as E
@@ -322,9 +314,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="slidercrank robustness")
-    configure_parser(parser)
-    return run(parser.parse_args(argv))
+    from .cli import main as cli
+
+    return cli(["robustness", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
