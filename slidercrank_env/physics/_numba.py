@@ -1,5 +1,6 @@
 """numba plumbing of the kernels: stack arrays, arrays carved from a buffer, views without
-reference counts, fixed-size tuples, and the one-line notice on stderr while compiling.
+reference counts, fixed-size tuples, the one-line notice on stderr while compiling, and a
+linear-time copy of inlined code for numba's inliner (:class:`_ScopeSharingCopy`).
 
 Each is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled
 overload inlined into its caller. Nothing here knows the physics.
@@ -7,11 +8,12 @@ overload inlined into its caller. Nothing here knows the physics.
 
 from __future__ import annotations
 
+import copy
 import sys
 
 import numpy as np
 from numba import types
-from numba.core import cgutils, event
+from numba.core import cgutils, event, inline_closurecall, ir
 from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
 from numba.np.unsafe.ndarray import to_fixed_tuple
@@ -178,3 +180,48 @@ class _CompileNotice(event.Listener):
 
 
 event.register("numba:compile", _CompileNotice())
+
+
+class _ScopeSharingCopy:
+    """The ``copy`` module as numba's inliner sees it, with one change: while a call is being
+    inlined, the callee's blocks are deep-copied with one memo per scope.
+
+    The inliner copies the callee block by block, each with a fresh memo, so every block
+    takes its own copy of the callee's whole scope (all its variables): quadratic in the
+    size of the callee, and the kernels nest inlined functions several levels deep (most
+    of a cold start went there). With a shared memo the scope is copied once; the copies
+    are otherwise the same, and the inliner points every inlined block at the caller's
+    scope afterwards, so the compiled code does not change."""
+
+    def __init__(self) -> None:
+        self.memos: dict | None = None
+
+    def deepcopy(self, obj, memo=None):
+        if memo is None and self.memos is not None and isinstance(obj, ir.Block):
+            memo = self.memos.setdefault(id(obj.scope), {})
+        return copy.deepcopy(obj, memo)
+
+    def __getattr__(self, name):
+        return getattr(copy, name)
+
+
+def _install_scope_sharing_copy() -> None:
+    worker = inline_closurecall.InlineWorker
+    if getattr(worker.inline_ir, "_shares_scope_copies", False):
+        return
+    shim = _ScopeSharingCopy()
+    original = worker.inline_ir
+
+    def inline_ir(self, *args, **kwargs):
+        outer, shim.memos = shim.memos, {}
+        try:
+            return original(self, *args, **kwargs)
+        finally:
+            shim.memos = outer
+
+    inline_ir._shares_scope_copies = True
+    inline_closurecall.copy = shim
+    worker.inline_ir = inline_ir
+
+
+_install_scope_sharing_copy()
