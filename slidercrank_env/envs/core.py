@@ -10,7 +10,9 @@ failure (:mod:`.tasks`) and the observation; with autoreset (the vector envs) th
 that ended in the previous step are reset in the same call, from random draws the core
 has written into the arena. No Python or numpy work per env. The single env calls
 :func:`step_one`, the same functions compiled for a batch of the constant size 1
-(straight-line code instead of loops over the batch).
+(straight-line code instead of loops over the batch), and the one-column physics
+(``kernels.rk4_column``). The physics is not inlined: every kernel calls one of its two
+compiled forms, so that a first start compiles it once per form.
 
 The arena's layout has names (:mod:`.arena`): the header ``A[H.<field>]``, the
 configuration ``C[CFG.<field>]``, the envs' table ``W[r.<quantity>, b]`` (``r`` =
@@ -199,12 +201,11 @@ def _midspans(W, pm, n, row, b0, b1):
 
 
 @njit(**INLINE)
-def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, work):
-    """Physics of the envs b0 <= b < b1 in one RK4 call on the stage arrays ``work``
-    (:func:`~slidercrank_env.physics.kernels.scratch`), the parameters shared or one set
-    per env (:func:`_batch_params`)."""
+def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, one_env):
+    """Physics of the envs b0 <= b < b1 in one RK4 call, the parameters shared or one set
+    per env (:func:`_batch_params`); ``one_env`` (a constant): the one-column physics."""
     K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed,
-              K.ps_columns(ps, b0, b1), K.pm_columns(pm, b0, b1), torque[b0:b1], work)
+              K.ps_columns(ps, b0, b1), K.pm_columns(pm, b0, b1), torque[b0:b1], one_env)
 
 
 def _batch_params(PS, PM, per_env):
@@ -274,9 +275,9 @@ def reset_views(A, k):
 
 
 @njit(**INLINE)
-def _step_envs(W, Bo, C, ps, pm, action, obs):
+def _step_envs(W, Bo, C, ps, pm, action, obs, one_env):
     """Command, physics, checks, reward and observation of every env, block by block
-    (``ps``, ``pm``: :func:`_batch_params`)."""
+    (``ps``, ``pm``: :func:`_batch_params`; ``one_env``, a constant: an arena of one env)."""
     B = W.shape[1]
     n = int(C[CFG.n_modes])
     r = arena_rows(C)
@@ -291,11 +292,10 @@ def _step_envs(W, Bo, C, ps, pm, action, obs):
     prescribed = C[CFG.prescribed] != 0.0
     cols = K.stack_empty((min(B, K.BLOCK),), np.int64)
     nan_acc = K.stack_empty((min(B, K.BLOCK),), np.float64)
-    work = K.scratch(base, K.scratch_columns(base, B))
     for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
         b1 = min(b0 + K.BLOCK, B)
         _command(W, Bo, C, r, action, b0, b1)
-        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, work)
+        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, one_env)
         m = _evaluate(W, Bo, C, r, pm, n, b0, b1, cols, nan_acc)
         _observe(W, C, r, obs, cols[:m])
     if C[CFG.delay] > 0.0:
@@ -363,7 +363,7 @@ def _build_array_kernels(stamp: int):
     @njit(**JIT)
     def step_arrays(W, Bo, C, ps, pm, action, obs):
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
-        _step_envs(W, Bo, C, ps, pm, action, obs)
+        _step_envs(W, Bo, C, ps, pm, action, obs, False)
 
     @njit(**JIT)
     def reset_arrays(A, W, Bo, C, PM, obs, index):
@@ -424,7 +424,7 @@ def _build_step_kernels(stamp: int, per_env: bool):
         if action.shape[0] != int(C[CFG.n_actions]):
             return np.nan
         ps, pm = _batch_params(PS, PM, per_env)
-        _step_envs(W, Bo, C, ps, pm, action, obs)
+        _step_envs(W, Bo, C, ps, pm, action, obs, True)
         _close(A, Bo, C, pending)
         return W[arena_rows(C).reward, 0]
 

@@ -14,6 +14,7 @@ import sys
 import numpy as np
 from numba import types
 from numba.core import cgutils, event, inline_closurecall, ir
+from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
 from numba.np.unsafe.ndarray import to_fixed_tuple
@@ -33,6 +34,14 @@ def unmanaged(arr):
     return arr
 
 
+def any_layout(arr):
+    """``arr`` typed, compiled, as an array of any layout (numba's "A"), with the same data;
+    plain Python gets ``arr`` itself. Callers that pass their arrays through it to one
+    compiled function share its one compiled version (a C-contiguous array and a slice of
+    one are different types, and each type is a compile of its own)."""
+    return arr
+
+
 def keep_alive(obj):
     """No-op use of ``obj`` that keeps a managed owner of :func:`unmanaged` views alive up to here."""
     return None
@@ -48,6 +57,13 @@ def _null_meminfo_view(typingctx, arr):
         dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
         return dst._getvalue()
     return arr(arr), codegen
+
+
+@intrinsic
+def _retyped_any_layout(typingctx, arr):
+    def codegen(context, builder, signature, args):
+        return impl_ret_borrowed(context, builder, signature.return_type, args[0])
+    return arr.copy(layout="A")(arr), codegen
 
 
 @intrinsic
@@ -153,6 +169,12 @@ def fixed_tuple(arr, n):
 @overload(fixed_tuple, inline="always")
 def _fixed_tuple_impl(arr, n):
     return lambda arr, n: to_fixed_tuple(arr, n)
+
+
+@overload(any_layout, inline="always")
+def _any_layout_impl(arr):
+    if isinstance(arr, types.Array):
+        return lambda arr: _retyped_any_layout(arr)
 
 
 @overload(keep_alive, inline="always")

@@ -23,10 +23,10 @@ by :func:`slidercrank_env.physics.model.pack`, shared by the batch; or one set p
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numba.extending import overload
 
-from ._numba import STACK_BYTES, carve, fixed_tuple, keep_alive, stack_empty, unmanaged  # noqa: F401 (toolkit)
+from ._numba import STACK_BYTES, any_layout, carve, fixed_tuple, keep_alive, stack_empty, unmanaged  # noqa: F401 (toolkit)
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
@@ -364,32 +364,78 @@ def cos_sin(Y, cs, b0, b1):
         cs[1, b] = np.sin(Y[0, b])
 
 
-@njit(**JIT)
-def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
-    """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
-    ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
+def _build_rk4_steps(one_column: bool):
+    @njit(**JIT)
+    def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+        """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
+        ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
 
-    cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
-    theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
-    ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed.
-    ``ps``, ``pm``: one parameter set (:func:`~slidercrank_env.physics.model.pack`) for the
-    batch, or one per column stacked on a last axis (``PS_SIZE`` x B, n x ``PM_SIZE`` x B)."""
-    B = Y.shape[1]
-    cs0 = np.empty((2, B))
-    cos_sin(Y, cs0, 0, B)
-    work = scratch(Y.shape[0], scratch_columns(Y.shape[0], B))
-    rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed, unmanaged(ps),
-            unmanaged(pm), unmanaged(torque_out), work)
-    keep_alive(cs0)
+        cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
+        theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
+        ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed.
+        ``ps``, ``pm``: one parameter set (:func:`~slidercrank_env.physics.model.pack`) for the
+        batch, or one per column stacked on a last axis (``PS_SIZE`` x B, n x ``PM_SIZE`` x B).
+        :func:`rk4_steps_one` is the same for B = 1 (see :func:`rk4_run`)."""
+        B = Y.shape[1]
+        cs0 = np.empty((2, B))
+        cos_sin(Y, cs0, 0, B)
+        rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed,
+                unmanaged(ps), unmanaged(pm), unmanaged(torque_out), one_column)
+        keep_alive(cs0)
+
+    return rk4_steps
+
+
+def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
+    """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
+    states (the environments keep them from the observation). ``ps``, ``pm`` are shared by
+    the batch (1-D, 2-D) or hold one parameter set per column (``PS_SIZE`` x B,
+    n x ``PM_SIZE`` x B: the randomized envs).
+
+    Every caller (the integrator, the single and the vector env) runs one of two compiled
+    functions, not an inlined copy of its own, so that a first start compiles the physics
+    once: :func:`rk4_columns` for any B, or, with ``one_column`` (a constant, compiled),
+    :func:`rk4_column` for B = 1, whose loops over the batch the compiler removes."""
+    run = rk4_column if one_column else rk4_columns
+    run(any_layout(Y), any_layout(cs0), tau, volt, dt, n_sub, prescribed, any_layout(ps), any_layout(pm),
+        torque_out)
+
+
+@overload(rk4_run, inline="always")
+def _rk4_run_impl(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
+    if isinstance(one_column, types.BooleanLiteral):
+        run = rk4_column if one_column.literal_value else rk4_columns
+
+        def impl(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
+            run(any_layout(Y), any_layout(cs0), tau, volt, dt, n_sub, prescribed, any_layout(ps), any_layout(pm),
+                torque_out)
+        return impl
+
+
+def _build_rk4_columns(one_column: bool):
+    @njit(**JIT)
+    def rk4_columns(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+        """:func:`rk4_run` (Y, cs0, ps and pm of any layout) on stage arrays of its own stack
+        frame (:func:`scratch`: allocated here, so that LLVM knows they do not overlap)."""
+        W = Y.shape[0]
+        Btot = 1 if one_column else Y.shape[1]
+        _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot,
+                    scratch(W, scratch_columns(W, Btot)))
+
+    return rk4_columns
+
+
+# module globals, not closure cells: numba keys a closure's cache entries by its pickled
+# cells, and a dispatcher pickles with a per-process id (a cache miss each run)
+rk4_columns = _build_rk4_columns(False)
+rk4_column = _build_rk4_columns(True)
+rk4_steps = _build_rk4_steps(False)
+rk4_steps_one = _build_rk4_steps(True)
 
 
 @njit(**INLINE)
-def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, work):
-    """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
-    states (the environments keep them from the observation) on caller-made ``work`` =
-    :func:`scratch` (W, nb_max). ``ps``, ``pm`` are shared by the batch (1-D, 2-D) or hold one
-    parameter set per column (``PS_SIZE`` x B, n x ``PM_SIZE`` x B: the randomized envs)."""
-    W, Btot = Y.shape
+def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot, work):
+    """The RK4 periods of the Btot states Y (W rows), in blocks of the columns of ``work``."""
     hs = dt / n_sub
     y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
     nb_max = min(BLOCK, Btot, y.shape[1])
