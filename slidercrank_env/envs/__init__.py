@@ -6,16 +6,16 @@
   :class:`SliderCrankConstantSpeedVectorEnv`): prescribed crank speed, piezo voltage only.
 
 Both run one compiled batched step (:mod:`.core`); the single env is a batch of one.
-Each task's reward terms, weights and failure rule are in :mod:`.tasks` (the module to
-edit, docs/extending.md), the observation channels in :mod:`.observation`, the arena's
-named layout in :mod:`.arena`. The SB3 adapter is ``agents/sb3_vec_env.py``.
+Each task's reward terms, weights, failure rule and observation channels are in
+:mod:`.tasks` (the module to edit, docs/extending.md), the arena's named layout in
+:mod:`.arena`. The SB3 adapter is ``agents/sb3_vec_env.py``.
 """
 
 from .actions import IDEAL_BOUND, scale_action, unscale_action
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, TASK_IDS, V0, env_config, make_layout
-from .observation import ObservationLayout
 from .recording import record_episode
 from .single import SliderCrankConstantSpeedEnv, SliderCrankEnv
+from .tasks import ObservationLayout
 from .vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv
 
 __all__ = ["SliderCrankEnv", "SliderCrankConstantSpeedEnv", "SliderCrankVectorEnv",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..physics import SliderCrankModel, SliderCrankParams
-from .observation import ObservationLayout
+from .tasks import ObservationLayout
 
 
 class CoreAttributes:

@@ -15,8 +15,7 @@ from typing import Any
 
 from ..physics import SliderCrankModel, SliderCrankParams, substeps
 from ..physics.params import unexpected_keywords_message
-from .observation import KINDS, ObservationLayout
-from .tasks import CONSTANT_SPEED, DEFAULT_WEIGHTS, V0, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH
+from .tasks import CONSTANT_SPEED, DEFAULT_WEIGHTS, KINDS, V0, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH, ObservationLayout
 
 __all__ = ["V0", "CONSTANT_SPEED", "TASK_IDS", "DEFAULT_WEIGHTS", "W_FAIL_PER_LENGTH", "W_SCALE_PER_LENGTH",
            "env_config", "make_layout", "task_id", "substeps_for"]

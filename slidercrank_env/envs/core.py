@@ -6,7 +6,7 @@ consume their random generator identically. A control step is ONE compiled call,
 :func:`step_kernel` (arena, action): clip and scale the actions, pass them through the
 delay line, advance the physics (``physics.kernels.rk4_run``, the project's only
 dynamics), then per env the divergence checks, the task's reward terms, reward and
-failure (:mod:`.tasks`) and the observation; with autoreset (the vector envs) the envs
+failure and the observation (:mod:`.tasks`); with autoreset (the vector envs) the envs
 that ended in the previous step are reset in the same call, from random draws the core
 has written into the arena. No Python or numpy work per env. The single env calls
 :func:`step_one`, the same functions compiled for a batch of the constant size 1
@@ -34,13 +34,12 @@ from numba.extending import overload
 from ..physics import SliderCrankModel, SliderCrankParams, _numba
 from ..physics import kernels as K
 from ..physics.model import pack
-from . import actions, arena, observation, starting, tasks
+from . import actions, arena, starting, tasks
 from .actions import action_bound, clip_action
 from .arena import CFG, CONFIG_SIZE, FLAG, FLAGS, HEADER, H, python_rows, rows_of
 from .config import EPISODE_SECONDS, MAX_ANGLE_PER_SUBSTEP, layout_of, nominal_params, speed_range, substeps_for
-from .observation import OBS_LIMIT, encode_columns
 from .starting import SteadyOrbits, orbit_state
-from .tasks import REWARD_TERMS, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH, Task, failure, reward, reward_terms
+from .tasks import REWARD_TERMS, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH, Task, encode_columns, failure, reward, reward_terms
 
 N_TERMS = len(REWARD_TERMS)
 
@@ -55,7 +54,7 @@ def _dependency_stamp() -> int:
     this file, so the stamp, held in the kernels' closure, keys their cache entries and a
     change of the physics kernels forces a recompile instead of running stale code."""
     digest = hashlib.sha256()
-    for module in (K, _numba, observation, actions, starting, arena, tasks):
+    for module in (K, _numba, actions, starting, arena, tasks):
         try:
             digest.update(Path(module.__file__).read_bytes())
         except (OSError, TypeError):  # no source file (e.g. a zip install): numba cannot cache anyway
@@ -606,8 +605,8 @@ class BatchCore:
         c[CFG.c_fail] = self.worst_step_cost
         c[CFG.penalty_steps] = self.penalty_steps
         c[CFG.obs_noise] = cfg["obs_noise"]
-        c[CFG.max_speed] = min(OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
-        c[CFG.q_max], c[CFG.q_dot_max] = min(p.l, OBS_LIMIT * p.r), OBS_LIMIT * p.r * p.omega_1
+        c[CFG.max_speed] = min(tasks.OBS_LIMIT * p.omega_1, MAX_ANGLE_PER_SUBSTEP * self.n_sub / self.dt)
+        c[CFG.q_max], c[CFG.q_dot_max] = min(p.l, tasks.OBS_LIMIT * p.r), tasks.OBS_LIMIT * p.r * p.omega_1
         c[CFG.n_measured] = len(self.measured)
         c[CFG.autoreset], c[CFG.at_speed] = float(self.autoreset), float(self.orbits is not None)
         if self.orbits is not None:
