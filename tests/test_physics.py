@@ -300,6 +300,33 @@ def test_mass_matrix_symmetric_positive_definite(n, axial):
 
 # ----- 5. closed forms for n = 1 and the general quadrature Lagrangian ----------------------
 
+def test_crank_rod_geometry_rows_are_the_named_quantities():
+    """kernels.crank_rod_geometry's rows are docs/model.md §2's C, p, s, c from
+    sin(psi) = lam sin(theta), and each derivative row (p', (1/C)', (1/C)'') is the
+    complex-step theta-derivative of the row it differentiates (exact to rounding)."""
+    from slidercrank_env.physics import kernels as K
+    from slidercrank_env.physics.model import pack
+
+    ps, _ = pack(P.paper(n_modes=1))
+    lam = P.paper(n_modes=1).lam
+    th = np.linspace(-np.pi, np.pi, 37)
+
+    def rows(theta):
+        T = np.empty((K.T_SIZE, theta.size), dtype=np.result_type(theta, float))
+        K.crank_rod_geometry.py_func(np.cos(theta), np.sin(theta), ps, T)
+        return T
+
+    T, Tc = rows(th), rows(th + 1j * CS)
+    psi = np.arcsin(lam * np.sin(th + 1j * CS))
+    np.testing.assert_allclose(T[K.T_C], np.cos(psi.real), rtol=1e-14)
+    np.testing.assert_allclose(T[K.T_D] * T[K.T_C], 1.0, rtol=1e-15)
+    np.testing.assert_allclose(T[K.T_P], psi.imag / CS, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(T[K.T_S], np.sin(th + psi.real), atol=1e-15)
+    np.testing.assert_allclose(T[K.T_CC], np.cos(th + psi.real), atol=1e-15)
+    for row, of in ((K.T_DP, K.T_P), (K.T_DD, K.T_D), (K.T_DDD, K.T_DD)):
+        np.testing.assert_allclose(T[row], Tc[of].imag / CS, rtol=1e-12, atol=1e-14)
+
+
 def test_closed_forms_n1():
     """docs/model.md §5's single-mode M_tt, M_tq, M_qq, h_t, h_q equal the general model."""
     rng = np.random.default_rng(11)

@@ -104,17 +104,10 @@ def _pm_columns_impl(pm, b0, b1):
 
 
 @njit(**INLINE)
-def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
-    """Fill M (N, N, B) and h (N, B) of M xi_dd + h = Q for the states Y (2N, B).
-
-    cos/sin(theta) come in as cth, sth (B,); h holds velocity terms, stiffness and gravity.
-    Parameters shared by the batch or one set per column (:func:`par`, :func:`mode_par`);
-    the axial-load switch is the same for every column."""
-    n = pm.shape[0]
-    N = n + 1
-    B = Y.shape[1]
-    axial = par(ps, PS_AXIAL, 0) != 0.0
-    for b in range(B):
+def crank_rod_geometry(cth, sth, ps, T):
+    """The crank-rod geometry of docs/model.md §2 and §5.4 into T, per column: C = cos(psi),
+    1/C, p = d psi / d theta, p', s = sin(theta + psi), c = cos(theta + psi), (1/C)', (1/C)''."""
+    for b in range(T.shape[1]):
         lam = par(ps, PS_LAM, b)
         lam2 = lam * lam
         S = lam * sth[b]
@@ -129,6 +122,17 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         dD = lam2 * sth[b] * cth[b] * D * D * D
         T[T_DD, b] = dD
         T[T_DDD, b] = lam2 * (cth[b] * cth[b] - sth[b] * sth[b]) * D * D * D + 3.0 * lam2 * sth[b] * cth[b] * D * D * dD
+
+
+@njit(**INLINE)
+def modal_sums(Y, pm, axial, T):
+    """The modal sums into T (docs/model.md §5.1, §7.1): A = sum_i a_i q_i, its rate
+    sum_i a_i q_dot_i, Q = sum_i q_i^2, sum_i q_i q_dot_i, and the chord shortening
+    u = sum_i kappa_i q_i^2 (0 without the axial-load option)."""
+    n = pm.shape[0]
+    N = n + 1
+    B = Y.shape[1]
+    for b in range(B):
         T[T_A1, b] = 0.0
         T[T_A1D, b] = 0.0
         T[T_Q2, b] = 0.0
@@ -145,7 +149,15 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
             T[T_Q2, b] += qi * qi
             T[T_Q2D, b] += qi * qdi
             T[T_U, b] += kap * qi * qi
-    for b in range(B):
+
+
+@njit(**INLINE)
+def crank_row(cth, sth, Y, ps, T, M, h):
+    """M_theta_theta (rod §5.2 + slider m_s X_theta^2, §5.4) and h_theta's rod and gravity
+    terms (§5.3, §5.5); leaves X_theta and the crank part H_theta_theta theta_dot^2 of
+    xi_dot^T H xi_dot in T, with x_B = r cos(theta) + l C - u / C (§7.1)."""
+    N = Y.shape[0] // 2
+    for b in range(Y.shape[1]):
         r = par(ps, PS_R, b)
         l = par(ps, PS_L, b)
         rhoA = par(ps, PS_RHOA, b)
@@ -162,13 +174,11 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         thd2 = thd * thd
         A1 = T[T_A1, b]
         Q2 = T[T_Q2, b]
-        # rod
         Mtt = par(ps, PS_IC, b) + rhoA * (r * r * l + p * p * l3 / 3.0 - r * c * p * l2
                                           + 0.5 * p * p * l * Q2 - 2.0 * p * r * s * A1)
         dMtt = rhoA * (2.0 * p * dp * l3 / 3.0 - r * l2 * (c * dp - s * (1.0 + p) * p)
                        + p * dp * l * Q2 - 2.0 * r * A1 * (dp * s + p * c * (1.0 + p)))
         ht = 0.5 * dMtt * thd2 + thd * rhoA * (p * p * l * T[T_Q2D, b] - 2.0 * p * r * s * T[T_A1D, b])
-        # slider at x_B = r cos(theta) + l C - u / C
         Xt = -r * s * D - u * dD
         T[T_XT, b] = Xt
         T[T_GAM, b] = (-r * (c * (1.0 + p) * D + s * dD) - u * T[T_DDD, b]) * thd2
@@ -176,6 +186,15 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         # gravity: U_g = g [m_c r_c sin(theta) + rho_A (r l sin(theta) / 2 + C A1)]
         h[0, b] = ht + par(ps, PS_G, b) * (par(ps, PS_MCRC, b) * cth[b]
                                            + rhoA * (0.5 * r * l * cth[b] - par(ps, PS_LAM, b) * sth[b] * p * A1))
+
+
+@njit(**INLINE)
+def slider_crank_force(Y, ps, pm, axial, T, h):
+    """Completes xi_dot^T H xi_dot with the axial-load terms H_theta_i, H_ij (§7.1) and adds
+    the slider's m_s X_theta (xi_dot^T H xi_dot) to h_theta (§5.4)."""
+    n = pm.shape[0]
+    N = n + 1
+    B = Y.shape[1]
     if axial:
         for i in range(n):
             for b in range(B):
@@ -184,6 +203,16 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
                 T[T_GAM, b] -= 2.0 * Y[N, b] * k2 * Y[1 + i, b] * T[T_DD, b] * qdi + k2 * T[T_D, b] * qdi * qdi
     for b in range(B):
         h[0, b] += par(ps, PS_MS, b) * T[T_XT, b] * T[T_GAM, b]
+
+
+@njit(**INLINE)
+def mode_rows(Y, ps, pm, T, M, h):
+    """The mode rows without the slider: M_theta_i = rho_A (r c a_i - p b_i), M_ij = m delta_ij
+    (§5.2) and h_i = (d_theta M_theta_i - d_qi M_theta_theta / 2) theta_dot^2 + m omega_i^2 q_i
+    + g rho_A C a_i (§5.3, §5.5)."""
+    n = pm.shape[0]
+    N = n + 1
+    B = Y.shape[1]
     for i in range(n):
         for b in range(B):
             r = par(ps, PS_R, b)
@@ -206,21 +235,45 @@ def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
         for j in range(n):
             for b in range(B):
                 M[i + 1, j + 1, b] = par(ps, PS_MMODE, b) if i == j else 0.0
-    if axial:
-        for i in range(n):
+
+
+@njit(**INLINE)
+def axial_slider_terms(Y, ps, pm, T, M, h):
+    """The axial-load option's slider terms on the mode rows (§7.1), with X_i = -2 kappa_i q_i / C:
+    M_theta_i += m_s X_theta X_i, M_ij += m_s X_i X_j, h_i += m_s X_i (xi_dot^T H xi_dot)."""
+    n = pm.shape[0]
+    B = Y.shape[1]
+    for i in range(n):
+        for b in range(B):
+            ms = par(ps, PS_MS, b)
+            k2i = 2.0 * mode_par(pm, i, PM_KAPPA, b)
+            Xi = -k2i * Y[1 + i, b] * T[T_D, b]
+            M[0, i + 1, b] += ms * T[T_XT, b] * Xi
+            M[i + 1, 0, b] = M[0, i + 1, b]
+            h[i + 1, b] += ms * Xi * T[T_GAM, b]
+        for j in range(n):
             for b in range(B):
-                ms = par(ps, PS_MS, b)
                 k2i = 2.0 * mode_par(pm, i, PM_KAPPA, b)
-                Xi = -k2i * Y[1 + i, b] * T[T_D, b]
-                M[0, i + 1, b] += ms * T[T_XT, b] * Xi
-                M[i + 1, 0, b] = M[0, i + 1, b]
-                h[i + 1, b] += ms * Xi * T[T_GAM, b]
-            for j in range(n):
-                for b in range(B):
-                    k2i = 2.0 * mode_par(pm, i, PM_KAPPA, b)
-                    k2j = 2.0 * mode_par(pm, j, PM_KAPPA, b)
-                    M[i + 1, j + 1, b] += (par(ps, PS_MS, b) * k2i * k2j * Y[1 + i, b] * Y[1 + j, b]
-                                           * T[T_D, b] * T[T_D, b])
+                k2j = 2.0 * mode_par(pm, j, PM_KAPPA, b)
+                M[i + 1, j + 1, b] += (par(ps, PS_MS, b) * k2i * k2j * Y[1 + i, b] * Y[1 + j, b]
+                                       * T[T_D, b] * T[T_D, b])
+
+
+@njit(**INLINE)
+def mass_and_bias(cth, sth, Y, ps, pm, T, M, h):
+    """Fill M (N, N, B) and h (N, B) of M xi_dd + h = Q (docs/model.md §5) for the states Y (2N, B).
+
+    cos/sin(theta) come in as cth, sth (B,); h holds velocity terms, stiffness and gravity.
+    Parameters shared by the batch or one set per column (:func:`par`, :func:`mode_par`);
+    the axial-load switch is the same for every column."""
+    axial = par(ps, PS_AXIAL, 0) != 0.0
+    crank_rod_geometry(cth, sth, ps, T)
+    modal_sums(Y, pm, axial, T)
+    crank_row(cth, sth, Y, ps, T, M, h)
+    slider_crank_force(Y, ps, pm, axial, T, h)
+    mode_rows(Y, ps, pm, T, M, h)
+    if axial:
+        axial_slider_terms(Y, ps, pm, T, M, h)
 
 
 @njit(**INLINE)
