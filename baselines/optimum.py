@@ -342,6 +342,27 @@ def _periodic_optimum(key: str, voltage_bound: float | None, max_periods: int, m
     cfg = json.loads(key)
     params = nominal_params(cfg)
     bound = action_bound(cfg["ideal_actuators"]) * params.voltage_limit if voltage_bound is None else float(voltage_bound)
+    omega, m, M, dt, Hp, gp, radius = _periodic_problem(key, max_periods, max_steps)
+    w_scale = max(float(np.max(np.abs(gp))), 1e-30)
+    v = box_least_squares(Hp / w_scale, gp / w_scale, bound)
+    w = Hp @ v + gp
+    return {
+        "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound,
+        "rms_w_mm": float(1e3 * np.sqrt(np.mean(w**2))), "peak_w_mm": float(1e3 * np.max(np.abs(w))),
+        "open_loop_rms_w_mm": float(1e3 * np.sqrt(np.mean(gp**2))), "open_loop_peak_w_mm": float(1e3 * np.max(np.abs(gp))),
+        "saturation": float(np.mean(np.abs(v) >= bound * (1 - 1e-9))),
+        "n_periods": m, "steps_per_cycle": M, "dt": dt, "floquet_radius": radius, "open_loop_stable": radius < 1.0,
+    }
+
+
+@lru_cache(maxsize=8)
+def _periodic_problem(key: str, max_periods: int, max_steps: int) -> tuple:
+    """The periodic problem of :func:`periodic_optimum` (cached apart from the bound, which
+    only the least-squares solve reads): omega [rad/s], the m periods and M held steps of
+    length dt [s], the affine map w = Hp V + gp of the orbit's deflections, and the open-loop
+    Floquet radius over one period."""
+    cfg = json.loads(key)
+    params = nominal_params(cfg)
     omega = cfg["omega_ref"] * params.omega_1
     period = 2 * math.pi / omega
     m, M = _cycle(period, cfg["dt"], max_periods, max_steps)
@@ -350,16 +371,5 @@ def _periodic_optimum(key: str, voltage_bound: float | None, max_periods: int, m
     cp = steps.condensed()
     Phi, Gam, d = steps.transition()
     lift = np.linalg.solve(np.eye(steps.n_state) - Phi, np.hstack([Gam, d[:, None]]))
-    Hp = cp.G @ lift[:, :M] + cp.H
-    gp = cp.G @ lift[:, M] + cp.g
-    w_scale = max(float(np.max(np.abs(gp))), 1e-30)
-    v = box_least_squares(Hp / w_scale, gp / w_scale, bound)
-    w = Hp @ v + gp
     radius = float(np.max(np.abs(np.linalg.eigvals(Phi)))) ** (1.0 / m)
-    return {
-        "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound,
-        "rms_w_mm": float(1e3 * np.sqrt(np.mean(w**2))), "peak_w_mm": float(1e3 * np.max(np.abs(w))),
-        "open_loop_rms_w_mm": float(1e3 * np.sqrt(np.mean(gp**2))), "open_loop_peak_w_mm": float(1e3 * np.max(np.abs(gp))),
-        "saturation": float(np.mean(np.abs(v) >= bound * (1 - 1e-9))),
-        "n_periods": m, "steps_per_cycle": M, "dt": dt, "floquet_radius": radius, "open_loop_stable": radius < 1.0,
-    }
+    return omega, m, M, dt, cp.G @ lift[:, :M] + cp.H, cp.G @ lift[:, M] + cp.g, radius

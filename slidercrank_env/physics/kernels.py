@@ -417,8 +417,15 @@ def cos_sin(Y, cs, b0, b1):
         cs[1, b] = np.sin(Y[0, b])
 
 
+def _compiled_as(name: str, function):
+    """``function`` compiled under the module-level ``name``: the two forms of one closure
+    then keep their cache entries in files of their own (processes that compile them at
+    once, slidercrank_env.precompile, do not overwrite each other's index)."""
+    function.__name__ = function.__qualname__ = name
+    return njit(**JIT)(function)
+
+
 def _build_rk4_steps(one_column: bool):
-    @njit(**JIT)
     def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
         """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
         ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
@@ -436,7 +443,7 @@ def _build_rk4_steps(one_column: bool):
                 unmanaged(ps), unmanaged(pm), unmanaged(torque_out), one_column)
         keep_alive(cs0)
 
-    return rk4_steps
+    return _compiled_as("rk4_steps_one" if one_column else "rk4_steps", rk4_steps)
 
 
 def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
@@ -466,7 +473,6 @@ def _rk4_run_impl(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, 
 
 
 def _build_rk4_columns(one_column: bool):
-    @njit(**JIT)
     def rk4_columns(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
         """:func:`rk4_run` (Y, cs0, ps and pm of any layout) on stage arrays of its own stack
         frame (:func:`scratch`: allocated here, so that LLVM knows they do not overlap)."""
@@ -475,7 +481,7 @@ def _build_rk4_columns(one_column: bool):
         _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot,
                     scratch(W, scratch_columns(W, Btot)))
 
-    return rk4_columns
+    return _compiled_as("rk4_column" if one_column else "rk4_columns", rk4_columns)
 
 
 # module globals, not closure cells: numba keys a closure's cache entries by its pickled

@@ -1,0 +1,86 @@
+"""Compile every form of the numba kernels into numba's cache, in parallel processes.
+
+A first use compiles the kernels it needs (a notice on stderr says so) and caches them
+for later runs. A machine that will start many processes (test workers, Ray workers, a
+container image) can pay that once, up front, on all its cores::
+
+    python -m slidercrank_env.precompile
+
+The kernels fall into two groups that share no compiled function: those of the single
+envs (the one-column physics) and those of the vector envs and the batched physics. Each
+group compiles in a process of its own, so two cores take about the time of the larger.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+
+GROUPS = ("single", "vector")
+_RANDOMIZED = {"EI": [0.9, 1.1]}  # any range: the per-env parameter form of the kernels
+
+
+def compile_group(group: str) -> None:
+    """Run everything of ``group`` once, in this process (what compiles it)."""
+    import gymnasium as gym
+    import numpy as np
+
+    from .physics import SliderCrankModel, SliderCrankParams, rk4_step
+
+    if group not in GROUPS:
+        raise ValueError(f"group must be one of {GROUPS}, got {group!r}")
+    for env_id in ("SliderCrank-v0", "SliderCrankConstantSpeed-v0"):
+        for extra in ({}, {"randomize": _RANDOMIZED}):
+            if group == "single":
+                env = gym.make(env_id, **extra)
+                env.reset(seed=0)
+                for dtype in (np.float32, np.float64):
+                    env.step(np.zeros(env.action_space.shape, dtype))
+            else:
+                envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **extra)
+                envs.reset(seed=0)
+                envs.step(np.zeros(envs.action_space.shape, np.float32))
+    if group == "vector":
+        model = SliderCrankModel(SliderCrankParams())
+        xi = np.zeros((2, model.n_dof))
+        rk4_step(model, np.zeros((2, 2 * model.n_dof)), 0.0, 0.0, 1e-3, 1)
+        model.bias_forces(xi, xi)
+        model.accelerations(xi, xi, 0.0, 0.0)
+        model.energy(xi, xi)
+
+
+def precompile(groups: tuple[str, ...] = GROUPS, quiet: bool = False) -> float:
+    """Compile ``groups`` in one process each, at once; returns the wall time [s]. Raises
+    ``RuntimeError`` with the process's stderr if one fails."""
+    start = time.perf_counter()
+    procs = {g: subprocess.Popen([sys.executable, "-m", "slidercrank_env.precompile", "--group", g], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True) for g in groups}
+    failed = {}
+    for group, proc in procs.items():
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            failed[group] = err
+    if failed:
+        raise RuntimeError("precompiling failed: " + "; ".join(f"{g}: {e.strip()[-2000:]}" for g, e in failed.items()))
+    seconds = time.perf_counter() - start
+    if not quiet:
+        print(f"slidercrank_env: kernels compiled or loaded from the cache in {seconds:.1f} s", file=sys.stderr)
+    return seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m slidercrank_env.precompile", description=__doc__.split("\n")[0])
+    parser.add_argument("--group", choices=GROUPS, help="compile one group in this process (default: every "
+                                                       "group, each in a process of its own)")
+    args = parser.parse_args(argv)
+    if args.group:
+        compile_group(args.group)
+    else:
+        precompile()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
