@@ -15,6 +15,7 @@ for and are kept.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,7 +85,8 @@ def _agent_entry(spec: str, env_id: str, common: dict, explicit: bool) -> Policy
         return None
     folder = Path(spec).parent if spec.endswith(".zip") else Path(spec)
     note = how if run == folder else f"{how}: {run.name}"
-    name = folder.name
+    # one seed of a shipped agent (…/ppo_constant_speed/seed2) is named with its agent
+    name = f"{folder.parent.name}_{folder.name}" if re.fullmatch(r"seed\d+", folder.name) else folder.name
     return PolicyEntry(name=name, spec=str(run), kind="agent", env_kwargs=own, note=note)
 
 

@@ -149,6 +149,8 @@ def test_folder_of_seed_runs_runs_one_seed(tmp_path):
     assert run.parent == multi and run.name in ("seed0", "seed1") and how
     entries, _ = select([str(multi)], "SliderCrankConstantSpeed-v0")
     assert entries[0].name == "ppo_multi" and entries[0].kind == "agent"
+    one_seed, _ = select([str(multi / "seed1")], "SliderCrankConstantSpeed-v0")
+    assert one_seed[0].name == "ppo_multi_seed1" and one_seed[0].spec == str(multi / "seed1")  # not just "seed1"
     curve = F.sweep_entries(entries, "SliderCrankConstantSpeed-v0", np.array([0.4]), SHORT, progress=False)[0]
     assert np.isfinite(curve.rms_w_mm).all() and not curve.failed.any()
     with pytest.raises(ValueError, match="trained on"):
