@@ -42,22 +42,20 @@ class SteadyOrbits:
     def _compute(self) -> np.ndarray:
         model, n = self.model, self.model.params.n_modes
         G, N = len(self.omegas), n + 1
-        # one speed at a time: the one-column physics, the one a single env runs (one compile)
-        columns = [np.zeros((2 * N, 1)) for _ in range(G)]
-        for Y, omega in zip(columns, self.omegas):
-            Y[N] = omega
         zero, out = np.zeros(1), np.empty(1)
-        if self.settle > 0:
-            n_settle = substeps(model, self.settle)
-            for Y in columns:
-                advance(model, Y, zero, zero, self.settle, n_settle, True, out)
+        n_settle = substeps(model, self.settle) if self.settle > 0 else 0
         w_lo, w_hi = float(self.omegas.min()), float(self.omegas.max())
         span = min(2 * math.pi / w_lo, MAX_SETTLE)  # one revolution of the slowest
         dt = min(2 * math.pi / (w_hi * self.n_theta), span / self.n_theta)
         n_samples = math.ceil(span / dt - 1e-9)
         n_sub = substeps(model, dt)
         samples = np.empty((n_samples, 2 * N, G))
-        for g, Y in enumerate(columns):
+        # one speed at a time: the one-column physics, the one a single env runs (one compile)
+        for g, omega in enumerate(self.omegas):
+            Y = np.zeros((2 * N, 1))
+            Y[N] = omega
+            if n_settle:
+                advance(model, Y, zero, zero, self.settle, n_settle, True, out)
             for k in range(n_samples):
                 samples[k, :, g] = Y[:, 0]
                 advance(model, Y, zero, zero, dt, n_sub, True, out)
