@@ -7,8 +7,9 @@ container image) can pay that once, up front, on all its cores::
     python -m slidercrank_env.precompile
 
 The kernels fall into two groups that share no compiled function: those of the single
-envs (the one-column physics) and those of the vector envs and the batched physics. Each
-group compiles in a process of its own, so two cores take about the time of the larger.
+envs (the one-column physics) with the model's batched terms (mass matrix, accelerations,
+energy), and those of the vector envs with the batched integrator. Each group compiles in
+a process of its own, so two cores take about the time of the larger.
 """
 
 from __future__ import annotations
@@ -42,13 +43,14 @@ def compile_group(group: str) -> None:
                 envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **extra)
                 envs.reset(seed=0)
                 envs.step(np.zeros(envs.action_space.shape, np.float32))
-    if group == "vector":
-        model = SliderCrankModel(SliderCrankParams())
+    model = SliderCrankModel(SliderCrankParams())
+    if group == "single":
         xi = np.zeros((2, model.n_dof))
-        rk4_step(model, np.zeros((2, 2 * model.n_dof)), 0.0, 0.0, 1e-3, 1)
         model.bias_forces(xi, xi)
         model.accelerations(xi, xi, 0.0, 0.0)
         model.energy(xi, xi)
+    else:
+        rk4_step(model, np.zeros((2, 2 * model.n_dof)), 0.0, 0.0, 1e-3, 1)
 
 
 def precompile(groups: tuple[str, ...] = GROUPS, quiet: bool = False) -> float:

@@ -378,10 +378,10 @@ _STAMP = _dependency_stamp()
 _step_arrays, _reset_arrays = _build_array_kernels(_STAMP)
 
 
-def _build_step_kernels(stamp: int, per_env: bool):
-    """The step kernels for arenas whose parameters are shared (``per_env`` False) or one
-    set per env (the randomized envs): built, and compiled on first use, for one form each,
-    so that envs without randomization never compile the per-env form."""
+def _build_step_kernel(stamp: int, per_env: bool):
+    """The step kernel for arenas whose parameters are shared (``per_env`` False) or one set
+    per env (the randomized envs): built, and compiled on first use, for one form each, so
+    that vector envs without randomization never compile the per-env form."""
 
     @njit(**JIT)
     def step_kernel(A, action):
@@ -408,11 +408,17 @@ def _build_step_kernels(stamp: int, per_env: bool):
             _reset_arrays(A, W, Bo, C, PM, obs, pending[:n_pending])
         return _close(A, Bo, C, pending)
 
+    return step_kernel
+
+
+def _build_step_one(stamp: int):
     @njit(**JIT)
     def step_one(A, action):
         """:func:`step_kernel` of an arena of one env without autoreset (the single env): the
         same functions, compiled for a batch of the constant size 1, which leaves straight-line
-        code instead of loops. Returns the step's reward, or NaN (nothing changed) if the
+        code instead of loops. The parameters are read in the per-env form, whose one column
+        is the same arithmetic as the shared set: one compiled form serves the single env with
+        and without randomization. Returns the step's reward, or NaN (nothing changed) if the
         action is not finite or has the wrong size (a reward is never NaN)."""
         stamp  # noqa: B018
         for k in range(action.shape[0]):
@@ -422,12 +428,11 @@ def _build_step_kernels(stamp: int, per_env: bool):
         C, W, Bo, pending, obs, PS, PM = arena_views(A, 1, 1)
         if action.shape[0] != int(C[CFG.n_actions]):
             return np.nan
-        ps, pm = _batch_params(PS, PM, per_env)
-        _step_envs(W, Bo, C, ps, pm, action, obs, True)
+        _step_envs(W, Bo, C, PS, PM, action, obs, True)
         _close(A, Bo, C, pending)
         return W[arena_rows(C).reward, 0]
 
-    return step_kernel, step_one
+    return step_one
 
 
 def _build_reset_kernel(stamp: int):
@@ -445,33 +450,32 @@ def _build_reset_kernel(stamp: int):
     return reset_kernel
 
 
-step_kernel, step_one = _build_step_kernels(_STAMP, False)
-step_kernel_per_env, step_one_per_env = _build_step_kernels(_STAMP, True)
+step_kernel = _build_step_kernel(_STAMP, False)
+step_kernel_per_env = _build_step_kernel(_STAMP, True)
+step_one = _build_step_one(_STAMP)
 reset_kernel = _build_reset_kernel(_STAMP)
 
 
-def step_kernels(per_env: bool):
-    """(:func:`step_kernel`, :func:`step_one`) for arenas with one parameter set per env
-    (``per_env``, the randomized envs) or a shared one."""
-    return (step_kernel_per_env, step_one_per_env) if per_env else (step_kernel, step_one)
+def step_kernel_for(per_env: bool):
+    """:func:`step_kernel` for arenas with one parameter set per env (``per_env``, the
+    randomized envs) or a shared one."""
+    return step_kernel_per_env if per_env else step_kernel
 
 
-def step_one_f32(per_env: bool):
-    """:func:`step_one` (of :func:`step_kernels`) for a float32 action of any layout, as the
-    compiled function itself: called without numba's dispatcher, whose type resolution is a
-    sixth of a single env's step. The caller guarantees the types: a C-contiguous float64
-    arena and a 1-D float32 action (anything else would be misread). Compiled, or loaded
-    from the cache, once."""
-    entry = _STEP_ONE_F32.get(per_env)
-    if entry is None:
-        one = step_kernels(per_env)[1]
-        compile_for = getattr(one, "compile", None)  # None under NUMBA_DISABLE_JIT
+def step_one_f32():
+    """:func:`step_one` for a float32 action of any layout, as the compiled function itself:
+    called without numba's dispatcher, whose type resolution is a sixth of a single env's
+    step. The caller guarantees the types: a C-contiguous float64 arena and a 1-D float32
+    action (anything else would be misread). Compiled, or loaded from the cache, once."""
+    global _STEP_ONE_F32
+    if _STEP_ONE_F32 is None:
+        compile_for = getattr(step_one, "compile", None)  # None under NUMBA_DISABLE_JIT
         entry = compile_for(types.float64(types.float64[::1], types.float32[:])) if compile_for else None
-        entry = _STEP_ONE_F32[per_env] = entry if callable(entry) else one  # numba's compile returns it
-    return entry
+        _STEP_ONE_F32 = entry if callable(entry) else step_one  # numba's compile returns it
+    return _STEP_ONE_F32
 
 
-_STEP_ONE_F32: dict = {}
+_STEP_ONE_F32 = None
 
 
 def raise_bad_action(action, shape: tuple[int, ...]) -> None:
@@ -563,7 +567,7 @@ class BatchCore:
         self.outputs = self.W[:self.info_rows]
         self._noise = self.W[self.rows.noise:]
         self._draw_views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._step_kernel = step_kernels(self.per_env)[0]
+        self._step_kernel = step_kernel_for(self.per_env)
 
     _VIEWS = ("C", "W", "Bo", "pending", "obs", "PS", "PM", "limits", "outputs", "_noise", "_draw_views",
               "_step_kernel")

@@ -14,7 +14,7 @@ from .actions import action_bound
 from .arena import FLAG, FLAGS
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
-from .core import BatchCore, raise_bad_action, step_kernels, step_one_f32
+from .core import BatchCore, raise_bad_action, step_one, step_one_f32
 from .info import INFO_KEYS, LazyInfo, lazy_info
 from .tasks import REWARD_TERMS
 
@@ -64,7 +64,7 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         self._arena = core.A
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
-        self._step_f32, self._step_one = step_one_f32(core.per_env), step_kernels(core.per_env)[1]
+        self._step_f32, self._step_one = step_one_f32(), step_one
         self._build_entries = self._entries
         self._pick = itemgetter(r.theta, r.theta_dot, r.w_mid, r.t, r.torque, r.voltage, r.omega_ref,
                                 *range(r.terms, r.terms + len(REWARD_TERMS)))

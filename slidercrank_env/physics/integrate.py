@@ -34,10 +34,12 @@ def advance(model: SliderCrankModel, Y: np.ndarray, torque: np.ndarray, voltage:
             n_sub: int, prescribed: bool, torque_out: np.ndarray) -> None:
     """The hot path, in place: Y is state-major, shape (2N, B), C-contiguous float64;
     torque, voltage and torque_out have shape (B,). No validation: callers check shapes
-    once, at construction. One state (B = 1) runs the one-column physics, which a single env
-    also uses (one compile for both)."""
-    steps = K.rk4_steps_one if Y.shape[1] == 1 else K.rk4_steps
-    steps(Y, torque, voltage, dt, n_sub, prescribed, *model.packed, torque_out)
+    once, at construction. One state (B = 1) runs the one-column physics with the parameters
+    in the form a single env's kernels use (one compile for both)."""
+    if Y.shape[1] == 1:
+        K.rk4_steps_one(Y, torque, voltage, dt, n_sub, prescribed, *model.packed_column, torque_out)
+    else:
+        K.rk4_steps(Y, torque, voltage, dt, n_sub, prescribed, *model.packed, torque_out)
 
 
 def rk4_step(model: SliderCrankModel, y: np.ndarray, torque, voltage, dt: float, n_sub: int,

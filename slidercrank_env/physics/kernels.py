@@ -237,7 +237,7 @@ def mode_rows(Y, ps, pm, T, M, h):
                 M[i + 1, j + 1, b] = par(ps, PS_MMODE, b) if i == j else 0.0
 
 
-@njit(**INLINE)
+@njit(**JIT)  # called, not inlined: only the axial-load model runs it (a shorter first compile)
 def axial_slider_terms(Y, ps, pm, T, M, h):
     """The axial-load option's slider terms on the mode rows (§7.1), with X_i = -2 kappa_i q_i / C:
     M_theta_i += m_s X_theta X_i, M_ij += m_s X_i X_j, h_i += m_s X_i (xi_dot^T H xi_dot)."""
@@ -313,7 +313,7 @@ def arrow_solve(M, F, prescribed, T, acc):
             acc[i, b] = (F[i, b] - M[0, i, b] * acc[0, b]) / M[i, i, b]
 
 
-@njit(**INLINE)
+@njit(**JIT)  # called, not inlined, as axial_slider_terms
 def cholesky_solve(M, F, first, acc):
     """Solve M[first:, first:] acc[first:] = F[first:] per column (M's lower part is overwritten;
     rows/columns below ``first`` are left untouched)."""

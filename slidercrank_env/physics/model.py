@@ -77,6 +77,13 @@ class SliderCrankModel:
     def packed(self) -> tuple[np.ndarray, np.ndarray]:
         return pack(self.params)
 
+    @cached_property
+    def packed_column(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`packed` as the one-column per-env form (``PS_SIZE`` x 1, n x ``PM_SIZE`` x 1)
+        that the single env's kernels read: the same arithmetic, one compiled physics."""
+        ps, pm = self.packed
+        return ps.reshape(-1, 1), pm.reshape(*pm.shape, 1)
+
     @property
     def n_dof(self) -> int:
         return self.params.n_modes + 1
