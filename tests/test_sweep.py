@@ -13,6 +13,8 @@ import pytest
 from benchmark.sweep import SweepSpec, read_trial
 
 TINY = Path(__file__).resolve().parents[1] / "agents" / "configs" / "sweeps" / "tiny.json"
+pytestmark = pytest.mark.xdist_group("ray")  # one worker: the module fixture's sweep runs once
+
 RUN_FILES = ("model.zip", "vecnormalize.pkl", "meta.json", "config.json", "evaluations.npz", "learning_curve.csv")
 
 
@@ -30,6 +32,17 @@ def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "tiny"
     assert cli(["sweep", str(TINY), "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the sweeps that run from Python (run_sweep uses a running Ray as it is),
+    started after the CLI's sweep has started and shut down its own."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("stable_baselines3")
+    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
 
 
 def _parameters(run_dir: Path) -> list[np.ndarray]:
@@ -66,7 +79,7 @@ def test_four_tiny_trainings_run_as_tune_trials(uninterrupted):
     assert rows[0]["final_eval_return"] != rows[1]["final_eval_return"]  # the seeds differ
 
 
-def test_killed_sweep_resumes_without_retraining_and_matches(uninterrupted, tmp_path):
+def test_killed_sweep_resumes_without_retraining_and_matches(uninterrupted, local_ray, tmp_path):
     out = tmp_path / "tiny"
     from benchmark.sweep import run_sweep
 
@@ -91,8 +104,7 @@ def test_killed_sweep_resumes_without_retraining_and_matches(uninterrupted, tmp_
         assert all(np.array_equal(a, b) for a, b in zip(_parameters(ours), _parameters(theirs)))
 
 
-def test_a_failing_trial_is_retried_and_reported(tmp_path):
-    pytest.importorskip("ray")
+def test_a_failing_trial_is_retried_and_reported(local_ray, tmp_path):
     from benchmark.sweep import run_sweep
 
     spec = _tiny(algos=["ppo"], seeds=[0], config={"ppo": {"total_timesteps": 64, "hyperparams": {"n_steps": "many"}}})
