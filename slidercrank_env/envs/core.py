@@ -200,18 +200,18 @@ def _midspans(W, pm, n, row, b0, b1):
 
 
 @njit(**INLINE)
-def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, one_env):
+def _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, physics):
     """Physics of the envs b0 <= b < b1 in one RK4 call, the parameters shared or one set
-    per env (:func:`_batch_params`); ``one_env`` (a constant): the one-column physics."""
+    per env (:func:`_batch_params`); ``physics``: the compiled form (``K.rk4_run``)."""
     K.rk4_run(Y[:, b0:b1], cs0[:, b0:b1], tau[b0:b1], volt[b0:b1], dt, n_sub, prescribed,
-              K.ps_columns(ps, b0, b1), K.pm_columns(pm, b0, b1), torque[b0:b1], one_env)
+              K.ps_columns(ps, b0, b1), K.pm_columns(pm, b0, b1), torque[b0:b1], physics)
 
 
 def _batch_params(PS, PM, per_env):
     """The arena's parameters as the physics kernels take them: with ``per_env`` (the
     randomized envs) all of them, one set per env (``PS`` (PS_SIZE, B), ``PM`` (n, PM_SIZE, B)),
     else the one shared set (``PS[:, 0]``, ``PM[:, :, 0]``). Compiled, ``per_env`` must be a
-    constant: each kernel is built for one of the two forms (:func:`_build_step_kernels`)."""
+    constant: each vector kernel is built for one of the two forms (:func:`_build_step_kernel`)."""
     return (PS, PM) if per_env else (PS[:, 0], PM[:, :, 0])
 
 
@@ -274,9 +274,10 @@ def reset_views(A, k):
 
 
 @njit(**INLINE)
-def _step_envs(W, Bo, C, ps, pm, action, obs, one_env):
+def _step_envs(W, Bo, C, ps, pm, action, obs, physics):
     """Command, physics, checks, reward and observation of every env, block by block
-    (``ps``, ``pm``: :func:`_batch_params`; ``one_env``, a constant: an arena of one env)."""
+    (``ps``, ``pm``: :func:`_batch_params`; ``physics``: ``K.rk4_column`` for an arena of one
+    env, else ``K.rk4_columns``)."""
     B = W.shape[1]
     n = int(C[CFG.n_modes])
     r = arena_rows(C)
@@ -294,7 +295,7 @@ def _step_envs(W, Bo, C, ps, pm, action, obs, one_env):
     for b0 in range(0, B, K.BLOCK):  # block by block, so that each block stays in cache
         b1 = min(b0 + K.BLOCK, B)
         _command(W, Bo, C, r, action, b0, b1)
-        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, one_env)
+        _advance(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque, b0, b1, physics)
         m = _evaluate(W, Bo, C, r, pm, n, b0, b1, cols, nan_acc)
         _observe(W, C, r, obs, cols[:m])
     if C[CFG.delay] > 0.0:
@@ -362,7 +363,7 @@ def _build_array_kernels(stamp: int):
     @njit(**JIT)
     def step_arrays(W, Bo, C, ps, pm, action, obs):
         stamp  # noqa: B018 (keys the numba cache, see _dependency_stamp)
-        _step_envs(W, Bo, C, ps, pm, action, obs, False)
+        _step_envs(W, Bo, C, ps, pm, action, obs, K.rk4_columns)
 
     @njit(**JIT)
     def reset_arrays(A, W, Bo, C, PM, obs, index):
@@ -428,7 +429,7 @@ def _build_step_one(stamp: int):
         C, W, Bo, pending, obs, PS, PM = arena_views(A, 1, 1)
         if action.shape[0] != int(C[CFG.n_actions]):
             return np.nan
-        _step_envs(W, Bo, C, PS, PM, action, obs, True)
+        _step_envs(W, Bo, C, PS, PM, action, obs, K.rk4_column)
         _close(A, Bo, C, pending)
         return W[arena_rows(C).reward, 0]
 
@@ -520,7 +521,7 @@ class BatchCore:
         self.rows = python_rows(self.n, self.n_act, self.delay, self.noise_rows)
         self.base = self.rows.torque  # rows of the physical state
         self.randomize = config["randomize"]
-        self.per_env = bool(self.randomize)  # one parameter set per env (step_kernels)
+        self.per_env = bool(self.randomize)  # one parameter set per env (step_kernel_for)
         self.factors = np.ones((B, len(self.randomize)))
         self.orbits = SteadyOrbits(self.model, *self.speed_range()) if config["start"] == "at_speed" else None
         w1, rng = self.params.omega_1, config["omega_ref_range"]

@@ -23,7 +23,7 @@ by :func:`slidercrank_env.physics.model.pack`, shared by the batch; or one set p
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 from numba.extending import overload
 
 from ._numba import STACK_BYTES, any_layout, carve, fixed_tuple, keep_alive, stack_empty, unmanaged  # noqa: F401 (toolkit)
@@ -425,51 +425,30 @@ def _compiled_as(name: str, function):
     return njit(**JIT)(function)
 
 
-def _build_rk4_steps(one_column: bool):
-    def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
-        """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
-        ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
-
-        cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
-        theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
-        ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed.
-        ``ps``, ``pm``: one parameter set (:func:`~slidercrank_env.physics.model.pack`) for the
-        batch, or one per column stacked on a last axis (``PS_SIZE`` x B, n x ``PM_SIZE`` x B).
-        :func:`rk4_steps_one` is the same for B = 1 (see :func:`rk4_run`)."""
-        B = Y.shape[1]
-        cs0 = np.empty((2, B))
-        cos_sin(Y, cs0, 0, B)
-        rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed,
-                unmanaged(ps), unmanaged(pm), unmanaged(torque_out), one_column)
-        keep_alive(cs0)
-
-    return _compiled_as("rk4_steps_one" if one_column else "rk4_steps", rk4_steps)
-
-
-def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
+@njit(**INLINE)
+def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, physics):
     """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
     states (the environments keep them from the observation). ``ps``, ``pm`` are shared by
     the batch (1-D, 2-D) or hold one parameter set per column (``PS_SIZE`` x B,
     n x ``PM_SIZE`` x B: the randomized envs).
 
-    Every caller (the integrator, the single and the vector env) runs one of two compiled
-    functions, not an inlined copy of its own, so that a first start compiles the physics
-    once: :func:`rk4_columns` for any B, or, with ``one_column`` (a constant, compiled),
-    :func:`rk4_column` for B = 1, whose loops over the batch the compiler removes."""
-    run = rk4_column if one_column else rk4_columns
-    run(any_layout(Y), any_layout(cs0), tau, volt, dt, n_sub, prescribed, any_layout(ps), any_layout(pm),
-        torque_out)
+    ``physics`` is one of the two compiled forms, :func:`rk4_columns` for any B or
+    :func:`rk4_column` for B = 1, whose loops over the batch the compiler removes. Every
+    caller (the integrator, the single and the vector env) calls one of them, not an
+    inlined copy of its own, so that a first start compiles the physics once; the arrays go
+    in as any layout, so that all callers share that compile."""
+    physics(any_layout(Y), any_layout(cs0), tau, volt, dt, n_sub, prescribed, any_layout(ps), any_layout(pm),
+            torque_out)
 
 
-@overload(rk4_run, inline="always")
-def _rk4_run_impl(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
-    if isinstance(one_column, types.BooleanLiteral):
-        run = rk4_column if one_column.literal_value else rk4_columns
-
-        def impl(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, one_column):
-            run(any_layout(Y), any_layout(cs0), tau, volt, dt, n_sub, prescribed, any_layout(ps), any_layout(pm),
-                torque_out)
-        return impl
+@njit(**INLINE)
+def _rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, physics):
+    B = Y.shape[1]
+    cs0 = np.empty((2, B))
+    cos_sin(Y, cs0, 0, B)
+    rk4_run(unmanaged(Y), unmanaged(cs0), unmanaged(tau), unmanaged(volt), dt, n_sub, prescribed,
+            unmanaged(ps), unmanaged(pm), unmanaged(torque_out), physics)
+    keep_alive(cs0)
 
 
 def _build_rk4_columns(one_column: bool):
@@ -488,8 +467,25 @@ def _build_rk4_columns(one_column: bool):
 # cells, and a dispatcher pickles with a per-process id (a cache miss each run)
 rk4_columns = _build_rk4_columns(False)
 rk4_column = _build_rk4_columns(True)
-rk4_steps = _build_rk4_steps(False)
-rk4_steps_one = _build_rk4_steps(True)
+
+
+@njit(**JIT)
+def rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+    """Advance the states Y (2N, B) = [theta, q, theta_dot, q_dot] in place by ``dt`` with
+    ``n_sub`` classic RK4 sub-steps, the inputs held (zero-order hold) over ``dt``.
+
+    cos/sin(theta) ride along as two extra states (no trig inside the stages), anchored to
+    theta at the start of the control period. ``torque_out`` (B,) receives the motor torque:
+    ``tau`` itself, or in prescribed mode the period-mean torque that imposed the speed.
+    ``ps``, ``pm``: one parameter set (:func:`~slidercrank_env.physics.model.pack`) for the
+    batch, or one per column stacked on a last axis (``PS_SIZE`` x B, n x ``PM_SIZE`` x B)."""
+    _rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, rk4_columns)
+
+
+@njit(**JIT)
+def rk4_steps_one(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+    """:func:`rk4_steps` for one state (B = 1), on the one-column physics."""
+    _rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, rk4_column)
 
 
 @njit(**INLINE)
