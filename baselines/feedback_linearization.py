@@ -1,4 +1,4 @@
-"""Feedback linearization (computed torque), paper §4.1, Eqs. 15-16 (MODEL.md §6)."""
+"""Feedback linearization (computed torque), paper §4.1, Eqs. 15-16 (docs/model.md §6)."""
 
 from __future__ import annotations
 

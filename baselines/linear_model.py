@@ -12,7 +12,7 @@ modal rows are linear in q, q_dot and V for any number of modes; gravity enters 
 :func:`constant_speed_steps` gets them by evaluating the step, in one batched compiled
 call, on the zero state and on basis-perturbed states: linearity makes these differences
 exact up to round-off (``tests/test_linear_model.py`` checks superposition). The
-axial-load option makes the mass matrix depend on q (MODEL.md §7), so the map is not
+axial-load option makes the mass matrix depend on q (docs/model.md §7), so the map is not
 affine there and these functions raise ``ValueError``.
 
 The mid-span deflection is ``w = output_row(params) @ x`` (the env's ``info["w_mid"]``),
@@ -66,7 +66,7 @@ def _check_linear(params: SliderCrankParams) -> None:
         raise ValueError(f"params must be SliderCrankParams, got {type(params).__name__}")
     if params.axial_load:
         raise ValueError("params: with axial_load=True the prescribed-speed rod is nonlinear in q (the slider "
-                         "terms m_s X_i X_j of the mass matrix grow with q^2, MODEL.md §7): no affine step map")
+                         "terms m_s X_i X_j of the mass matrix grow with q^2, docs/model.md §7): no affine step map")
 
 
 def state_scales(params: SliderCrankParams) -> np.ndarray:

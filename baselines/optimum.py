@@ -177,7 +177,7 @@ def check_convex(env_id: str, config: Mapping[str, Any]) -> None:
         raise ValueError(f"env: the optimum needs the prescribed crank speed ({CONSTANT_SPEED}); on {env_id} the "
                          f"crank is free, the rod's response is nonlinear in the inputs and the problem is not convex")
     if config["params"].get("axial_load", False):
-        raise ValueError("params: with axial_load=True the prescribed-speed rod is nonlinear in q (MODEL.md §7): "
+        raise ValueError("params: with axial_load=True the prescribed-speed rod is nonlinear in q (docs/model.md §7): "
                          "the optimum's problem is not convex")
 
 

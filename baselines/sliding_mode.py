@@ -1,4 +1,4 @@
-"""Sliding-mode control of q_1 at imposed crank speed, paper §4.2, Eqs. 17-23 (MODEL.md §6)."""
+"""Sliding-mode control of q_1 at imposed crank speed, paper §4.2, Eqs. 17-23 (docs/model.md §6)."""
 
 from __future__ import annotations
 
