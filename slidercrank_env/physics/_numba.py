@@ -2,8 +2,9 @@
 reference counts, fixed-size tuples, the one-line notice on stderr while compiling, and a
 linear-time copy of inlined code for numba's inliner (:class:`_ScopeSharingCopy`).
 
-Each is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled
-overload inlined into its caller. Nothing here knows the physics.
+Each is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled form
+inlined into its caller: an intrinsic (:func:`_intrinsic_with_python`) or, for ``fixed_tuple``, an
+overload. Nothing here knows the physics.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 
 import numpy as np
 from numba import types
-from numba.core import cgutils, event, inline_closurecall, ir
+from numba.core import cgutils, config, event, inline_closurecall, ir
 from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
@@ -49,6 +50,9 @@ def keep_alive(obj):
 
 @intrinsic
 def _null_meminfo_view(typingctx, arr):
+    if not isinstance(arr, types.Array):
+        return None
+
     def codegen(context, builder, signature, args):
         src = context.make_array(arr)(context, builder, value=args[0])
         dst = context.make_array(arr)(context, builder)
@@ -61,6 +65,9 @@ def _null_meminfo_view(typingctx, arr):
 
 @intrinsic
 def _retyped_any_layout(typingctx, arr):
+    if not isinstance(arr, types.Array):
+        return None
+
     def codegen(context, builder, signature, args):
         return impl_ret_borrowed(context, builder, signature.return_type, args[0])
     return arr.copy(layout="A")(arr), codegen
@@ -145,22 +152,6 @@ def _carved_array(typingctx, A, offset, shape, dtype):
     return arrty(A, offset, shape, dtype), codegen
 
 
-@overload(stack_empty, inline="always")
-def _stack_empty_impl(shape, dtype):
-    return lambda shape, dtype: _stack_array(shape, dtype)
-
-
-@overload(carve, inline="always")
-def _carve_impl(A, offset, shape, dtype):
-    return lambda A, offset, shape, dtype: _carved_array(A, offset, shape, dtype)
-
-
-@overload(unmanaged, inline="always")
-def _unmanaged_impl(arr):
-    if isinstance(arr, types.Array):
-        return lambda arr: _null_meminfo_view(arr)
-
-
 def fixed_tuple(arr, n):
     """The first ``n`` items of the 1-D ``arr`` as a tuple; compiled, ``n`` must be a constant."""
     return tuple(arr[:n])
@@ -171,15 +162,26 @@ def _fixed_tuple_impl(arr, n):
     return lambda arr, n: to_fixed_tuple(arr, n)
 
 
-@overload(any_layout, inline="always")
-def _any_layout_impl(arr):
-    if isinstance(arr, types.Array):
-        return lambda arr: _retyped_any_layout(arr)
+def _intrinsic_with_python(intrinsic_, python):
+    """``intrinsic_`` under the name and docstring of the plain function ``python``, which it
+    runs when called from Python (``NUMBA_DISABLE_JIT``, and the core's numpy views).
+
+    Compiled code calls the intrinsic directly: numba emits its code at the call site. An
+    ``@overload`` wrapper would be compiled in full as a function of its own for every
+    argument type, only to be inlined (about a second of a single env's first start)."""
+    if config.DISABLE_JIT:
+        return python
+    cls = type(intrinsic_)
+    intrinsic_.__class__ = type(python.__name__, (cls,), {"__call__": lambda self, *a, **k: python(*a, **k),
+                                                          "__doc__": python.__doc__})
+    return intrinsic_
 
 
-@overload(keep_alive, inline="always")
-def _keep_alive_impl(obj):
-    return lambda obj: _use(obj)
+stack_empty = _intrinsic_with_python(_stack_array, stack_empty)
+carve = _intrinsic_with_python(_carved_array, carve)
+unmanaged = _intrinsic_with_python(_null_meminfo_view, unmanaged)
+any_layout = _intrinsic_with_python(_retyped_any_layout, any_layout)
+keep_alive = _intrinsic_with_python(_use, keep_alive)
 
 
 class _CompileNotice(event.Listener):
