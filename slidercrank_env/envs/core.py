@@ -23,6 +23,7 @@ same layout.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from pathlib import Path
@@ -463,20 +464,15 @@ def step_kernel_for(per_env: bool):
     return step_kernel_per_env if per_env else step_kernel
 
 
+@functools.cache
 def step_one_f32():
     """:func:`step_one` for a float32 action of any layout, as the compiled function itself:
     called without numba's dispatcher, whose type resolution is a sixth of a single env's
     step. The caller guarantees the types: a C-contiguous float64 arena and a 1-D float32
     action (anything else would be misread). Compiled, or loaded from the cache, once."""
-    global _STEP_ONE_F32
-    if _STEP_ONE_F32 is None:
-        compile_for = getattr(step_one, "compile", None)  # None under NUMBA_DISABLE_JIT
-        entry = compile_for(types.float64(types.float64[::1], types.float32[:])) if compile_for else None
-        _STEP_ONE_F32 = entry if callable(entry) else step_one  # numba's compile returns it
-    return _STEP_ONE_F32
-
-
-_STEP_ONE_F32 = None
+    compile_for = getattr(step_one, "compile", None)  # None under NUMBA_DISABLE_JIT
+    entry = compile_for(types.float64(types.float64[::1], types.float32[:])) if compile_for else None
+    return entry if callable(entry) else step_one  # numba's compile returns it
 
 
 def raise_bad_action(action, shape: tuple[int, ...]) -> None:

@@ -417,14 +417,6 @@ def cos_sin(Y, cs, b0, b1):
         cs[1, b] = np.sin(Y[0, b])
 
 
-def _compiled_as(name: str, function):
-    """``function`` compiled under the module-level ``name``: the two forms of one closure
-    then keep their cache entries in files of their own (processes that compile them at
-    once, slidercrank_env.precompile, do not overwrite each other's index)."""
-    function.__name__ = function.__qualname__ = name
-    return njit(**JIT)(function)
-
-
 @njit(**INLINE)
 def rk4_run(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, physics):
     """:func:`rk4_steps` from caller-given ``cs0`` = (cos, sin)(theta) (2, B) of the start
@@ -451,22 +443,25 @@ def _rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, physics)
     keep_alive(cs0)
 
 
-def _build_rk4_columns(one_column: bool):
-    def rk4_columns(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
-        """:func:`rk4_run` (Y, cs0, ps and pm of any layout) on stage arrays of its own stack
-        frame (:func:`scratch`: allocated here, so that LLVM knows they do not overlap)."""
-        W = Y.shape[0]
-        Btot = 1 if one_column else Y.shape[1]
-        _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot,
-                    scratch(W, scratch_columns(W, Btot)))
-
-    return _compiled_as("rk4_column" if one_column else "rk4_columns", rk4_columns)
+@njit(**INLINE)
+def _rk4_on_stack(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, Btot):
+    W = Y.shape[0]
+    _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot,
+                scratch(W, scratch_columns(W, Btot)))
 
 
-# module globals, not closure cells: numba keys a closure's cache entries by its pickled
-# cells, and a dispatcher pickles with a per-process id (a cache miss each run)
-rk4_columns = _build_rk4_columns(False)
-rk4_column = _build_rk4_columns(True)
+@njit(**JIT)
+def rk4_columns(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+    """:func:`rk4_run` (Y, cs0, ps and pm of any layout) on stage arrays of its own stack
+    frame (:func:`scratch`: allocated here, so that LLVM knows they do not overlap)."""
+    _rk4_on_stack(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, Y.shape[1])
+
+
+@njit(**JIT)
+def rk4_column(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
+    """:func:`rk4_columns` for one state: the batch size is the constant 1, so the compiler
+    turns the loops over the batch into straight-line code."""
+    _rk4_on_stack(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, 1)
 
 
 @njit(**JIT)
