@@ -6,10 +6,12 @@ container image) can pay that once, up front, on all its cores::
 
     python -m slidercrank_env.precompile
 
-The kernels fall into two groups that share no compiled function: those of the single
-envs (the one-column physics) with the model's batched terms (mass matrix, accelerations,
-energy), and those of the vector envs with the batched integrator. Each group compiles in
-a process of its own, so two cores take about the time of the larger.
+The forms fall into two groups of about equal compile time, each compiled in a process of
+its own, so that two cores take about the time of the larger: the single envs (the
+one-column physics), the randomized vector envs (the physics with one parameter set per
+column) and the model's accelerations; the nominal vector envs (the physics with a shared
+parameter set) with float32 and float64 actions, the batched integrator, and the model's
+other batched terms (bias forces, energy).
 """
 
 from __future__ import annotations
@@ -28,29 +30,37 @@ def compile_group(group: str) -> None:
     import gymnasium as gym
     import numpy as np
 
-    from .physics import SliderCrankModel, SliderCrankParams, rk4_step
+    from .physics import SliderCrankModel, SliderCrankParams, kernels, rk4_step
 
     if group not in GROUPS:
         raise ValueError(f"group must be one of {GROUPS}, got {group!r}")
-    for env_id in ("SliderCrank-v0", "SliderCrankConstantSpeed-v0"):
-        for extra in ({}, {"randomize": _RANDOMIZED}):
-            if group == "single":
+    env_ids = ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")
+    vector_forms = ([({"randomize": _RANDOMIZED}, (np.float32,))] if group == "single" else
+                    [({}, (np.float32, np.float64))])
+    for env_id in env_ids:
+        if group == "single":
+            for extra in ({}, {"randomize": _RANDOMIZED}):
                 env = gym.make(env_id, **extra)
                 env.reset(seed=0)
                 for dtype in (np.float32, np.float64):
                     env.step(np.zeros(env.action_space.shape, dtype))
-            else:
-                envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **extra)
-                envs.reset(seed=0)
-                envs.step(np.zeros(envs.action_space.shape, np.float32))
+        for extra, dtypes in vector_forms:
+            envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **extra)
+            envs.reset(seed=0)
+            for dtype in dtypes:
+                envs.step(np.zeros(envs.action_space.shape, dtype))
     model = SliderCrankModel(SliderCrankParams())
+    states = np.zeros((2 * model.n_dof, 2))
+    inputs = np.zeros(2)
+    xi = np.zeros((2, model.n_dof))
     if group == "single":
-        xi = np.zeros((2, model.n_dof))
-        model.bias_forces(xi, xi)
+        per_column = [np.repeat(a[..., None], 2, axis=-1) for a in model.packed]
+        kernels.rk4_steps(states, inputs, inputs, 1e-3, 1, False, *per_column, np.empty(2))
         model.accelerations(xi, xi, 0.0, 0.0)
-        model.energy(xi, xi)
     else:
         rk4_step(model, np.zeros((2, 2 * model.n_dof)), 0.0, 0.0, 1e-3, 1)
+        model.bias_forces(xi, xi)
+        model.energy(xi, xi)
 
 
 def precompile(groups: tuple[str, ...] = GROUPS, quiet: bool = False) -> float:
