@@ -10,7 +10,6 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from . import kernels as K
 from .model import SliderCrankModel, _inputs
@@ -134,6 +133,8 @@ def reference_solve(model: SliderCrankModel, y0, t_span: tuple[float, float], to
                     dense_output: bool = False):
     """High-accuracy reference: scipy ``solve_ivp`` (DOP853). torque/voltage are constants
     or functions ``u(t, y)``. Returns scipy's OdeResult (``.t``, ``.y`` of shape (2N, T))."""
+    from scipy.integrate import solve_ivp  # here, not at import: scipy.integrate is most of an env's warm start
+
     tau_fn, volt_fn = _as_fn(torque), _as_fn(voltage)
 
     def rhs(t, y):
