@@ -22,45 +22,82 @@ import sys
 import time
 
 GROUPS = ("single", "vector")
-_RANDOMIZED = {"EI": [0.9, 1.1]}  # any range: the per-env parameter form of the kernels
+ENV_IDS = ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")
+_RANDOMIZED = {"randomize": {"EI": [0.9, 1.1]}}  # any range: the per-env parameter form of the kernels
 
 
 def compile_group(group: str) -> None:
     """Run everything of ``group`` once, in this process (what compiles it)."""
+    if group not in GROUPS:
+        raise ValueError(f"group must be one of {GROUPS}, got {group!r}")
+    if group == "single":
+        _single_group()
+    else:
+        _vector_group()
+
+
+def _single_group() -> None:
+    """The single envs (nominal and randomized, float32 and float64 actions), the randomized
+    vector envs, the batched integrator with one parameter set per column, the model's
+    accelerations."""
+    import numpy as np
+
+    from .physics import kernels
+
+    for env_id in ENV_IDS:
+        for options in ({}, _RANDOMIZED):
+            _run_single(env_id, options, (np.float32, np.float64))
+        _run_vector(env_id, _RANDOMIZED, (np.float32,))
+    model, states, xi = _model_and_states()
+    per_column = [np.repeat(a[..., None], 2, axis=-1) for a in model.packed]
+    inputs = np.zeros(2)
+    kernels.rk4_steps(states, inputs, inputs, 1e-3, 1, False, *per_column, np.empty(2))
+    model.accelerations(xi, xi, 0.0, 0.0)
+
+
+def _vector_group() -> None:
+    """The nominal vector envs (float32 and float64 actions), the batched integrator with a
+    shared parameter set, the model's bias forces and energy."""
+    import numpy as np
+
+    from .physics import rk4_step
+
+    for env_id in ENV_IDS:
+        _run_vector(env_id, {}, (np.float32, np.float64))
+    model, states, xi = _model_and_states()
+    rk4_step(model, states.T, 0.0, 0.0, 1e-3, 1)
+    model.bias_forces(xi, xi)
+    model.energy(xi, xi)
+
+
+def _run_single(env_id: str, options: dict, dtypes: tuple) -> None:
     import gymnasium as gym
     import numpy as np
 
-    from .physics import SliderCrankModel, SliderCrankParams, kernels, rk4_step
+    env = gym.make(env_id, **options)
+    env.reset(seed=0)
+    for dtype in dtypes:
+        env.step(np.zeros(env.action_space.shape, dtype))
 
-    if group not in GROUPS:
-        raise ValueError(f"group must be one of {GROUPS}, got {group!r}")
-    env_ids = ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")
-    vector_forms = ([({"randomize": _RANDOMIZED}, (np.float32,))] if group == "single" else
-                    [({}, (np.float32, np.float64))])
-    for env_id in env_ids:
-        if group == "single":
-            for extra in ({}, {"randomize": _RANDOMIZED}):
-                env = gym.make(env_id, **extra)
-                env.reset(seed=0)
-                for dtype in (np.float32, np.float64):
-                    env.step(np.zeros(env.action_space.shape, dtype))
-        for extra, dtypes in vector_forms:
-            envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **extra)
-            envs.reset(seed=0)
-            for dtype in dtypes:
-                envs.step(np.zeros(envs.action_space.shape, dtype))
+
+def _run_vector(env_id: str, options: dict, dtypes: tuple) -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    envs = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point", **options)
+    envs.reset(seed=0)
+    for dtype in dtypes:
+        envs.step(np.zeros(envs.action_space.shape, dtype))
+
+
+def _model_and_states():
+    """The default model, two states (2N, 2) and two generalized coordinates (2, N), zero."""
+    import numpy as np
+
+    from .physics import SliderCrankModel, SliderCrankParams
+
     model = SliderCrankModel(SliderCrankParams())
-    states = np.zeros((2 * model.n_dof, 2))
-    inputs = np.zeros(2)
-    xi = np.zeros((2, model.n_dof))
-    if group == "single":
-        per_column = [np.repeat(a[..., None], 2, axis=-1) for a in model.packed]
-        kernels.rk4_steps(states, inputs, inputs, 1e-3, 1, False, *per_column, np.empty(2))
-        model.accelerations(xi, xi, 0.0, 0.0)
-    else:
-        rk4_step(model, np.zeros((2, 2 * model.n_dof)), 0.0, 0.0, 1e-3, 1)
-        model.bias_forces(xi, xi)
-        model.energy(xi, xi)
+    return model, np.zeros((2 * model.n_dof, 2)), np.zeros((2, model.n_dof))
 
 
 def precompile(groups: tuple[str, ...] = GROUPS, quiet: bool = False) -> float:

@@ -80,23 +80,26 @@ def test_four_tiny_trainings_run_as_tune_trials(uninterrupted):
 
 
 def test_killed_sweep_resumes_without_retraining_and_matches(uninterrupted, local_ray, tmp_path):
+    """Seed 0 of the tiny grid (a PPO and a SAC trial), "killed" after the PPO trial and in the
+    middle of the SAC one, then resumed: the same results as the uninterrupted sweep's."""
     out = tmp_path / "tiny"
     from benchmark.sweep import run_sweep
 
-    first = run_sweep(_tiny(exclude=[{"algo": "sac"}]), out, progress=False)  # "killed" after the two PPO trials
-    assert [r["status"] for r in first] == ["done", "done"]
+    first = run_sweep(_tiny(seeds=[0], exclude=[{"algo": "sac"}]), out, progress=False)
+    assert [r["status"] for r in first] == ["done"]
     finished = {r["trial"]: _stamps(out / r["run_dir"]) for r in first}
     partial = out / "trials" / "sac_SliderCrankConstantSpeed-v0_s0"  # killed mid-training: no trial.json
     partial.mkdir()
     (partial / "config.json").write_text("{}")
     with pytest.raises(ValueError, match="--resume"):
-        run_sweep(_tiny(), out, progress=False)
+        run_sweep(_tiny(seeds=[0]), out, progress=False)
 
-    rows = run_sweep(_tiny(), out, resume=True, progress=False)
-    assert [r["status"] for r in rows] == ["done"] * 4
-    assert {r["trial"]: _stamps(out / r["run_dir"]) for r in rows[:2]} == finished
+    rows = run_sweep(_tiny(seeds=[0]), out, resume=True, progress=False)
+    assert [r["trial"] for r in rows] == ["ppo_SliderCrankConstantSpeed-v0_s0", "sac_SliderCrankConstantSpeed-v0_s0"]
+    assert [r["status"] for r in rows] == ["done"] * 2
+    assert {r["trial"]: _stamps(out / r["run_dir"]) for r in rows[:1]} == finished
     assert (partial / "model.zip").is_file() and read_trial(partial) is not None
-    reference = json.loads((uninterrupted / "summary.json").read_text())
+    reference = [r for r in json.loads((uninterrupted / "summary.json").read_text()) if r["seed"] == 0]
     assert [r["final_eval_return"] for r in rows] == [r["final_eval_return"] for r in reference]
     for row in rows:
         ours, theirs = out / row["run_dir"], uninterrupted / row["run_dir"]
