@@ -133,7 +133,7 @@ def reference_solve(model: SliderCrankModel, y0, t_span: tuple[float, float], to
                     dense_output: bool = False):
     """High-accuracy reference: scipy ``solve_ivp`` (DOP853). torque/voltage are constants
     or functions ``u(t, y)``. Returns scipy's OdeResult (``.t``, ``.y`` of shape (2N, T))."""
-    from scipy.integrate import solve_ivp  # here, not at import: scipy.integrate is most of an env's warm start
+    from scipy.integrate import solve_ivp  # here, not at import: no env needs it, and every env process would load it
 
     tau_fn, volt_fn = _as_fn(torque), _as_fn(voltage)
 
