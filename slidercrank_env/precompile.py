@@ -6,12 +6,9 @@ container image) can pay that once, up front, on all its cores::
 
     python -m slidercrank_env.precompile
 
-The forms fall into two groups of about equal compile time, each compiled in a process of
-its own, so that two cores take about the time of the larger: the single envs (the
-one-column physics), the randomized vector envs (the physics with one parameter set per
-column) and the model's accelerations; the nominal vector envs (the physics with a shared
-parameter set) with float32 and float64 actions, the batched integrator, and the model's
-other batched terms (bias forces, energy).
+The forms fall into two groups of about equal compile time, :func:`_single_group` and
+:func:`_vector_group`, each compiled in a process of its own, so that two cores take about
+the time of the larger.
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ def test_double_registration_is_harmless():
     assert gym.spec("SliderCrank-v0").max_episode_steps == 500
 
 
-HEAVY = ("torch", "stable_baselines3", "matplotlib", "slidercrank_env.envs.sb3", "scipy.integrate")
+HEAVY = ("torch", "stable_baselines3", "matplotlib", "agents", "scipy.integrate")
 
 
 def _loaded_after(code: str) -> list[str]:
