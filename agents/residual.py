@@ -41,7 +41,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from slidercrank_env.physics.params import unexpected_keywords_message
+from slidercrank_env.errors import unexpected_keywords_message
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from slidercrank_env.envs.config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, task_id
 from slidercrank_env.envs.info import INFO_KEYS, lazy_info
-from slidercrank_env.envs.vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv, _SliderCrankVectorBase
+from slidercrank_env.envs.vector import SliderCrankConstantSpeedVectorEnv, SliderCrankVectorEnv
+from slidercrank_env.envs.vector import SliderCrankVectorBase as _SliderCrankVectorBase
 
 _ARRAY_KEYS = ("q", "q_dot")
 _ENV_KEYS = frozenset(INFO_KEYS)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from slidercrank_env.envs.config import substeps_for
-from slidercrank_env.physics.params import unexpected_keywords_message
+from slidercrank_env.errors import unexpected_keywords_message
 
 from ._mpc_qp import QPSolution, StageWeights, TrackingQP
 from .base import Controller, describe_env, holding_torque

@@ -26,7 +26,7 @@ import numpy as np
 
 from slidercrank_env.envs.actions import action_bound
 from slidercrank_env.envs.config import CONSTANT_SPEED, env_config, nominal_params
-from slidercrank_env.physics.params import unexpected_keywords_message
+from slidercrank_env.errors import unexpected_keywords_message
 
 from .base import describe_env
 from .linear_model import AffineSteps, constant_speed_steps, env_substeps, episode_steps

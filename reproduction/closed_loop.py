@@ -260,7 +260,7 @@ def _trace(name, env, kw, traj, policy: _SwitchedOn, ctrl, switch_on, options) -
     lam = getattr(ctrl, "lam", None)
     surface = q_dot[:, 0] + lam * q[:, 0] if lam is not None else np.full(q.shape[0], np.nan)
     return Trace(name=name, env_id=env.spec.id if env.spec else "", env_kwargs=dict(kw), dt=float(u.dt),
-                 omega_ref=float(np.asarray(u.omega_ref).reshape(-1)[0]), omega_1=float(u.params.omega_1),
+                 omega_ref=float(np.asarray(u.omega_ref_rad_s).reshape(-1)[0]), omega_1=float(u.params.omega_1),
                  t=_prepend(first["t"], traj.t), theta=_prepend(first["theta"], traj.theta),
                  theta_dot=_prepend(first["theta_dot"], traj.theta_dot), q=q, q_dot=q_dot,
                  w_mid=_prepend(first["w_mid"], traj.w_mid), torque=_prepend(np.nan, traj.torque),

@@ -65,7 +65,7 @@ def test_fl_ideal_tracks_critically_damped_after_switch_on():
     infos, _a, states, _o = surviving_rollout(ctrl, env, 450)
     t, theta, thd = col(infos, "t"), col(infos, "theta"), col(infos, "theta_dot")
     q1, qd1 = col(infos, "q")[:, 0], col(infos, "q_dot")[:, 0]
-    w_ref, w1 = env.unwrapped.omega_ref, env.unwrapped.params.omega_1
+    w_ref, w1 = env.unwrapped.omega_ref_rad_s, env.unwrapped.params.omega_1
     theta0 = ctrl.slot(states[-1], "theta0")
     e = wrap_angle(theta - theta0 - w_ref * t)
     ed = thd - w_ref
@@ -97,7 +97,7 @@ def test_fl_constant_speed_and_two_modes_drive_q1_to_zero(open_loop_peak):
     ctrl = baselines.make("fl", env2, switch_on=0.0)
     infos2, _a, states, _o = run_steps(ctrl, env2, 250)
     t2, q = col(infos2, "t"), col(infos2, "q")
-    e = wrap_angle(col(infos2, "theta") - ctrl.slot(states[-1], "theta0") - env2.unwrapped.omega_ref * t2)
+    e = wrap_angle(col(infos2, "theta") - ctrl.slot(states[-1], "theta0") - env2.unwrapped.omega_ref_rad_s * t2)
     assert q.shape[1] == 2
     assert np.max(np.abs(q[t2 > 1.0, 0])) < 0.01 * open_loop_peak
     assert np.max(np.abs(e[t2 > 2.0])) < 0.02
@@ -186,7 +186,7 @@ def test_saturated_fl_keeps_the_crank_linearized():
     ctrl = baselines.make("fl", env, switch_on=0.0)
     infos, actions, states, _o = run_steps(ctrl, env, 300)
     t = col(infos, "t")
-    e = wrap_angle(col(infos, "theta") - ctrl.slot(states[-1], "theta0") - env.unwrapped.omega_ref * t)
+    e = wrap_angle(col(infos, "theta") - ctrl.slot(states[-1], "theta0") - env.unwrapped.omega_ref_rad_s * t)
     assert np.mean(np.abs(actions[:, 1]) >= 1.0) > 0.3  # the piezo saturates most of the time
     assert np.max(np.abs(actions[:, 0])) < 1.0  # the motor does not
     assert np.max(np.abs(e[t > 2.0])) < 0.02
@@ -197,7 +197,7 @@ def test_pi_dvf_holds_the_speed_better_than_open_loop():
     err = {}
     for name in ("pi-dvf", "open-loop"):
         infos, *_ = run_steps(baselines.make(name, env), env, 300)
-        err[name] = np.sqrt(np.mean((col(infos, "theta_dot") - env.unwrapped.omega_ref) ** 2)) / env.unwrapped.omega_ref
+        err[name] = np.sqrt(np.mean((col(infos, "theta_dot") - env.unwrapped.omega_ref_rad_s) ** 2)) / env.unwrapped.omega_ref_rad_s
     assert err["pi-dvf"] < 0.1 < 0.2 < err["open-loop"]
 
 

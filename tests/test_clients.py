@@ -52,7 +52,7 @@ def test_an_action_from_another_process_takes_the_compiled_float32_path():
     (minutes, in every worker)."""
     import pickle
 
-    from slidercrank_env.envs import core
+    from slidercrank_env.envs import step as core
 
     env = gym.make(V0_ID)
     env.reset(seed=0)

@@ -26,13 +26,12 @@ from slidercrank_env.envs import (
     unscale_action,
 )
 from slidercrank_env.envs.config import W_FAIL_PER_LENGTH
+from slidercrank_env.envs.info import INFO_KEYS
 from slidercrank_env.physics import SliderCrankModel, SliderCrankParams, rk4_step
 
 IDS = ["SliderCrank-v0", "SliderCrankConstantSpeed-v0"]
 CLASSES = {"SliderCrank-v0": SliderCrankEnv, "SliderCrankConstantSpeed-v0": SliderCrankConstantSpeedEnv}
 SEEDS = [0, 7]
-INFO_KEYS = {"theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
-             "diverged", "failure", "omega_ref"}
 
 
 def zeros(env):
@@ -179,7 +178,7 @@ def test_contract_attributes():
     env.reset(seed=0)
     assert isinstance(env.params, SliderCrankParams) and isinstance(env.model, SliderCrankModel)
     assert env.dt == 0.01 and env.n_substeps == 1
-    assert env.omega_ref == pytest.approx(0.3 * env.params.omega_1)
+    assert env.omega_ref_rad_s == pytest.approx(0.3 * env.params.omega_1)
     assert env.layout.size == env.observation_space.shape[0] == 8
     three = gym.make("SliderCrank-v0", params={"n_modes": 3}).unwrapped
     assert three.observation_space.shape == (12,)
@@ -440,7 +439,7 @@ def test_starting_state_options():
     at_speed = gym.make("SliderCrank-v0", initial_deflection=0.0)
     _, info = at_speed.reset(seed=0)
     assert info["theta_dot"] == pytest.approx(0.4 * p.omega_1) and info["t"] == 0.0
-    assert set(info) == INFO_KEYS
+    assert list(info) == list(INFO_KEYS)
     # "at_speed" is the steady orbit: one revolution at constant speed brings the rod back
     model, y = at_speed.unwrapped.model, at_speed.unwrapped.state
     y1, _ = rk4_step(model, y, 0.0, 0.0, 2 * math.pi / y[2], 400, prescribed=True)
@@ -454,7 +453,7 @@ def test_starting_state_options():
     ranged = gym.make("SliderCrank-v0", omega_ref_range=[0.2, 0.3])
     speeds = [ranged.reset(seed=s)[1]["omega_ref"] / p.omega_1 for s in range(10)]
     assert min(speeds) >= 0.2 and max(speeds) <= 0.3 and np.ptp(speeds) > 0.02
-    assert ranged.unwrapped.omega_ref == pytest.approx(speeds[-1] * p.omega_1)
+    assert ranged.unwrapped.omega_ref_rad_s == pytest.approx(speeds[-1] * p.omega_1)
 
 
 def test_domain_randomization_per_episode():

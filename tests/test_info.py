@@ -12,6 +12,7 @@ import pytest
 
 import slidercrank_env  # noqa: F401
 from slidercrank_env.envs.info import INFO_KEYS, LazyInfo, lazy_info
+from slidercrank_env.envs.tasks import REWARD_TERMS
 
 KEYS = frozenset({"a", "b"})
 
@@ -93,7 +94,7 @@ def test_single_env_info_is_the_step_snapshot():
         assert info["theta"] == y[0] and info["theta_dot"] == y[2]
         assert np.array_equal(info["q"], y[1:2]) and np.array_equal(info["q_dot"], y[3:])
         assert info["torque"] == pytest.approx(0.5) and info["saturated"] is False
-        assert set(info["reward_terms"]) == {"vibration", "tracking", "effort", "rate"}
+        assert list(info["reward_terms"]) == list(REWARD_TERMS)
     infos[0]["q"][0] = 1.0  # arrays are the info's own
     assert infos[1]["q"][0] != 1.0 and env.unwrapped.state[1] != 1.0
 

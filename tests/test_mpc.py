@@ -88,7 +88,7 @@ def _full_cost(env, y0, a, a_prev, w, T):
     """The MPC's objective on SliderCrank-v0 by single shooting through the compiled step."""
     u = env.unwrapped
     p = u.params
-    omega_ref = u.omega_ref
+    omega_ref = u.omega_ref_rad_s
     y, cost, prev = y0.copy(), 0.0, a_prev
     for j in range(T):
         y, _tq = rk4_step(u.model, y, a[j, 0] * p.torque_limit, a[j, 1] * p.voltage_limit, u.dt, u.n_substeps)

@@ -723,16 +723,16 @@ def test_prescribed_rk4_holds_speed_and_reports_mean_torque():
 
 
 def test_unmanaged_views_alias_their_owner():
-    """The refcount-free views used inside the step kernel (kernels.unmanaged) read and
+    """The refcount-free views used inside the step kernel (_jit.unmanaged) read and
     write the owner's memory with its shape and strides, also for a strided slice, and an
     owner allocated inside compiled code outlives its views up to keep_alive."""
     from numba import njit
 
-    from slidercrank_env.physics import kernels
+    from slidercrank_env import _jit
 
     @njit
     def fill_through_view(a):
-        v = kernels.unmanaged(a)
+        v = _jit.unmanaged(a)
         for i in range(v.shape[0]):
             for j in range(v.shape[1]):
                 v[i, j] = 10.0 * i + j
@@ -741,13 +741,13 @@ def test_unmanaged_views_alias_their_owner():
     @njit
     def sum_of_scratch(n):
         owner = np.empty(n)
-        v = kernels.unmanaged(owner)
+        v = _jit.unmanaged(owner)
         for i in range(n):
             v[i] = i
         s = 0.0
         for i in range(n):
             s += v[i]
-        kernels.keep_alive(owner)
+        _jit.keep_alive(owner)
         return s
 
     base = np.zeros((6, 5))

@@ -46,7 +46,7 @@ def test_make_vec_builds_the_native_env(env_id):
     obs, info = envs.reset(seed=0)
     assert envs.observation_space.contains(obs)
     assert info["q"].shape == (3, 1) and info["_q"].all()
-    assert envs.omega_ref.shape == (3,)
+    assert envs.omega_ref_rad_s.shape == (3,)
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -168,7 +168,7 @@ def test_sb3_adapter_has_vecenv_semantics():
     obs = venv.reset()
     obs_n, _ = native.reset(seed=9)
     np.testing.assert_array_equal(obs, obs_n)
-    assert venv.get_attr("omega_ref") == list(native.unwrapped.omega_ref)
+    assert venv.get_attr("omega_ref_rad_s") == list(native.unwrapped.omega_ref_rad_s)
     for k in range(4):
         action = np.full((3, 1), 0.2, dtype=np.float32)
         obs, rewards, dones, infos = venv.step(action)
@@ -276,7 +276,7 @@ def test_vector_pickle_round_trip_continues_identically_through_autoresets(kwarg
             np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(r1[4]["q"], r2[4]["q"])
     assert resets > 0  # the continued stretch went through autoresets
-    assert clone.unwrapped._core.W.base is not envs.unwrapped._core.W.base
+    assert clone.unwrapped._core.table.base is not envs.unwrapped._core.table.base
 
 
 _PLAIN_ENV_SCRIPT = r"""

@@ -3,7 +3,7 @@
 Real actuators (the default): actions are clipped to [-1, 1], so the torque and voltage
 saturate at their limits. Ideal actuators (``ideal_actuators=True``, the paper's
 unlimited actuators): the action box is [-1000, 1000] and nothing inside it is clipped.
-The rule is :func:`clip_action`, compiled into the environments' step (``envs/core.py``)
+The rule is :func:`clip_action`, compiled into the environments' step (``envs/step.py``)
 and applied by :func:`scale_action` to numpy arrays; controllers call :func:`scale_action`
 / :func:`unscale_action`.
 """
@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from .._jit import INLINE
 
 #: Half-width of the action box with ideal (unlimited) actuators, in units of the limits.
 IDEAL_BOUND = 1e3
@@ -22,7 +24,7 @@ def action_bound(ideal: bool) -> float:
     return IDEAL_BOUND if ideal else 1.0
 
 
-@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+@njit(**INLINE)
 def clip_action(x, bound):
     """An action (a scalar) clipped to [-bound, bound], by selects: min and max compile to
     branches, which would keep the step's loops over the envs from vectorizing."""

@@ -13,8 +13,8 @@ from collections.abc import Mapping
 from dataclasses import fields
 from typing import Any
 
+from ..errors import unexpected_keywords_message
 from ..physics import SliderCrankModel, SliderCrankParams, substeps
-from ..physics.params import unexpected_keywords_message
 from .tasks import CONSTANT_SPEED, DEFAULT_WEIGHTS, KINDS, V0, W_FAIL_PER_LENGTH, W_SCALE_PER_LENGTH, ObservationLayout
 
 __all__ = ["V0", "CONSTANT_SPEED", "TASK_IDS", "DEFAULT_WEIGHTS", "W_FAIL_PER_LENGTH", "W_SCALE_PER_LENGTH",

@@ -1,16 +1,98 @@
-"""The ``info`` dict of a step, built when it is first read."""
+"""The ``info`` dict of a step: its entries (:data:`INFO`, where a step's outputs hold each:
+:class:`InfoPlan`), built when it is first read (:class:`LazyInfo`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
+from .arena import FLAG, FLAGS, Rows
 from .tasks import REWARD_TERMS
 
-INFO_KEYS = ("theta", "theta_dot", "q", "q_dot", "w_mid", "t", "torque", "voltage", "saturated", "reward_terms",
-             "diverged", "failure", "omega_ref")
-TERM_KEYS = REWARD_TERMS
+#: The entries of a step's info, in order: key -> (what it holds, unit), all SI. A key names
+#: a row of the envs' table (:class:`~.arena.Rows`; "q", "q_dot": the n rows of the modes),
+#: a flag (:data:`~.arena.FLAGS`) or, "reward_terms", one entry per reward term.
+INFO = {
+    "theta": ("crank angle θ (not wrapped)", "rad"),
+    "theta_dot": ("crank speed θ̇", "rad/s"),
+    "q": ("modal amplitudes, an array (n,)", "m"),
+    "q_dot": ("modal velocities, an array (n,)", "m/s"),
+    "w_mid": ("mid-span deflection w(l/2)", "m"),
+    "t": ("time since the episode's start", "s"),
+    "torque": ("motor torque applied over the step", "N m"),
+    "voltage": ("piezo voltage applied over the step", "V"),
+    "saturated": ("an action was outside the box (clipped)", "bool"),
+    "reward_terms": ("dict: the unweighted reward terms, one per row of the reward table", "-"),
+    "diverged": ("terminated by numerical divergence", "bool"),
+    "failure": ("terminated by the deflection bound", "bool"),
+    "omega_ref": ("the episode's reference (or prescribed) crank speed", "rad/s"),
+}
+INFO_KEYS = tuple(INFO)
+MODE_KEYS = ("q", "q_dot")
+TERMS_KEY = "reward_terms"
+#: The keys of a single env's lazy info, and of a vector env's (with Gymnasium's masks ``_key``).
+SINGLE_KEYS = frozenset(INFO_KEYS)
+STACKED_KEYS = frozenset(INFO_KEYS + tuple("_" + k for k in INFO_KEYS))
 _MISSING = object()
+_ROW, _MODES, _FLAG, _TERMS = range(4)
+
+
+def info_table() -> str:
+    """:data:`INFO` as the rows of a markdown table (the env docstrings' Info section)."""
+    rows = [("Key", "Value", "Unit")] + [(key, what, unit) for key, (what, unit) in INFO.items()]
+    widths = [max(len(row[c]) for row in rows) for c in range(3)]
+    lines = ["| " + " | ".join(cell.ljust(w) for cell, w in zip(row, widths)) + " |" for row in rows]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)
+
+
+class InfoPlan:
+    """Where each :data:`INFO` entry lives in a step's outputs: the rows of the envs' table
+    up to ``rows.memory`` and the flags; builds the entries of one env (:meth:`single`) or
+    stacked over the envs (:meth:`stacked`)."""
+
+    def __init__(self, rows: Rows, n_modes: int):
+        terms = slice(rows.terms, rows.terms + len(REWARD_TERMS))
+        self.plan = []
+        for key in INFO_KEYS:
+            if key == TERMS_KEY:
+                self.plan.append((key, _TERMS, terms))
+            elif key in MODE_KEYS:
+                self.plan.append((key, _MODES, slice(getattr(rows, key), getattr(rows, key) + n_modes)))
+            elif key in FLAGS:
+                self.plan.append((key, _FLAG, int(FLAG[key])))
+            else:
+                self.plan.append((key, _ROW, getattr(rows, key)))
+
+    def single(self, values: np.ndarray, flags: bytes) -> dict:
+        """The entries of one env from its column ``values`` and its flag bytes: Python
+        floats and bools, the modes' arrays copies."""
+        numbers = values.tolist()
+        out = {}
+        for key, kind, at in self.plan:
+            if kind == _ROW:
+                out[key] = numbers[at]
+            elif kind == _FLAG:
+                out[key] = flags[at] == 1
+            elif kind == _MODES:
+                out[key] = values[at].copy()
+            else:
+                out[key] = dict(zip(REWARD_TERMS, numbers[at]))
+        return out
+
+    def stacked(self, values: np.ndarray, flags: np.ndarray, every: np.ndarray) -> dict:
+        """The entries over the envs from fresh copies of the output rows ``values`` (rows, B)
+        and ``flags`` (FLAGS, B), each with Gymnasium's mask ``_key`` (``every``)."""
+        out = {}
+        for key, kind, at in self.plan:
+            if kind == _TERMS:
+                terms = dict(zip(REWARD_TERMS, values[at]))
+                out[key] = {**terms, **dict.fromkeys(["_" + name for name in terms], every)}
+            else:
+                out[key] = flags[at] if kind == _FLAG else values[at].T if kind == _MODES else values[at]
+        return {**out, **dict.fromkeys(["_" + key for key in out], every)}
 
 
 def _filling(name: str):

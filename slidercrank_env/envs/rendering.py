@@ -90,10 +90,11 @@ def render_frame(model: SliderCrankModel, y, *, torque: float = 0.0, voltage: fl
 
 def frame_of_core(core, b: int = 0, **kwargs) -> np.ndarray:
     """Frame of env ``b`` of a :class:`~slidercrank_env.envs.core.BatchCore`."""
-    W, r = core.W, core.rows
+    table, r = core.table, core.rows
     model = core.model if not core.randomize else SliderCrankModel(core.episode_params(b))
-    return render_frame(model, W[:r.torque, b], torque=float(W[r.torque, b]), voltage=float(W[r.voltage, b]),
-                        t=float(W[r.t, b]), omega_ref=float(W[r.omega_ref, b]), **kwargs)
+    return render_frame(model, table[:r.torque, b], torque=float(table[r.torque, b]),
+                        voltage=float(table[r.voltage, b]), t=float(table[r.t, b]),
+                        omega_ref=float(table[r.omega_ref, b]), **kwargs)
 
 
 class HumanViewer:

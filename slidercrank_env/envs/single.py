@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from operator import itemgetter
 from typing import Any
 
 import gymnasium as gym
@@ -14,14 +13,14 @@ from .actions import action_bound
 from .arena import FLAG, FLAGS
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, V0, env_config
-from .core import BatchCore, raise_bad_action, step_one, step_one_f32
-from .info import INFO_KEYS, LazyInfo, lazy_info
-from .tasks import REWARD_TERMS
+from .core import BatchCore, raise_bad_action
+from .info import SINGLE_KEYS, InfoPlan, LazyInfo, info_table, lazy_info
+from .step import step_one, step_one_f32
+from .tasks import DEFAULT_WEIGHTS, reward_table, worst_step_cost
 
 _F32 = np.dtype(np.float32)
 _FLOATS = (_F32, np.dtype(np.float64))
 RENDER_MODES = ("human", "rgb_array")
-_LAZY_KEYS = frozenset(INFO_KEYS)
 _new_info, _set_entry = dict.__new__, dict.__setitem__
 
 
@@ -31,7 +30,20 @@ def check_render_mode(render_mode: str | None, modes=RENDER_MODES) -> str | None
     return render_mode
 
 
-class _SliderCrankBase(CoreAttributes, gym.Env):
+def with_tables(cls):
+    """Fill the generated parts of a task's docstring: the reward table (``{reward_table}``,
+    :func:`~.tasks.reward_table`), the failure cost of the default weights (``{c_fail}``) and
+    the info table (``{info_table}``, :data:`~.info.INFO`)."""
+    doc = cls.__doc__
+    indent = doc[:doc.index("{reward_table}")].rsplit("\n", 1)[1]
+    for name, text in (("{reward_table}", reward_table(cls._task)), ("{info_table}", info_table()),
+                       ("{c_fail}", f"{worst_step_cost(DEFAULT_WEIGHTS[cls._task]):g}")):
+        doc = doc.replace(name, text.replace("\n", "\n" + indent))
+    cls.__doc__ = doc
+    return cls
+
+
+class SliderCrankBase(CoreAttributes, gym.Env):
     """Shared implementation; the subclasses' docstrings are the specifications. They name
     ``gym.Env`` among their direct bases again: skrl's ``wrap_env`` detects Gymnasium by those."""
 
@@ -55,19 +67,16 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
     def _bind_views(self) -> None:
         """Views into the core's arrays read by ``step`` (rebuilt after unpickling)."""
         core = self._core
-        r = core.rows
         self._outputs, self._flags_byte = core.output_bytes()
         self._terminated_byte = self._flags_byte + FLAG.terminated
         self._diverged_byte = self._flags_byte + FLAG.diverged
         self._obs = core.obs[0]
-        self._q_rows, self._q_dot_rows = slice(r.q, r.theta_dot), slice(r.q_dot, r.torque)
-        self._arena = core.A
+        self._arena = core.arena
         self._noise = core._noise if core.noise_rows else None
         self._action_shape = core.action_shape
         self._step_f32, self._step_one = step_one_f32(), step_one
         self._build_entries = self._entries
-        self._pick = itemgetter(r.theta, r.theta_dot, r.w_mid, r.t, r.torque, r.voltage, r.omega_ref,
-                                *range(r.terms, r.terms + len(REWARD_TERMS)))
+        self._info_plan = InfoPlan(core.rows, core.n)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -87,9 +96,10 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         return self._core.episode_params(0)
 
     @property
-    def omega_ref(self) -> float:
-        """Reference (SliderCrank-v0) or prescribed (constant-speed) crank speed of the episode [rad/s]."""
-        return float(self._core.W[self._core.rows.omega_ref, 0])
+    def omega_ref_rad_s(self) -> float:
+        """Reference (SliderCrank-v0) or prescribed (constant-speed) crank speed of the episode
+        [rad/s], ``info["omega_ref"]`` (the ``omega_ref`` argument counts in ω1)."""
+        return float(self._core.table[self._core.rows.omega_ref, 0])
 
     @property
     def state(self) -> np.ndarray:
@@ -129,24 +139,17 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
         out = self._outputs.tobytes()
         info = _new_info(LazyInfo)  # lazy_info(...) inlined: a call is a visible part of this step
         _set_entry(info, "diverged", out[self._diverged_byte] == 1)
-        info._src = (_LAZY_KEYS, self._build_entries, out)
+        info._src = (SINGLE_KEYS, self._build_entries, out)
         return self._obs.copy(), reward, out[self._terminated_byte] == 1, False, info
 
     def _info(self, out: bytes) -> LazyInfo:
         """The info of the step whose outputs are the snapshot ``out`` (``core.output_bytes``)."""
-        return lazy_info(_LAZY_KEYS, self._entries, out, "diverged", out[self._diverged_byte] == 1)
+        return lazy_info(SINGLE_KEYS, self._entries, out, "diverged", out[self._diverged_byte] == 1)
 
     def _entries(self, out: bytes) -> dict:
         """The info entries from a step's snapshot ``out``: output column, then flags."""
-        v = np.frombuffer(out, np.float64, count=self._core.info_rows)
-        f = out[self._flags_byte:self._flags_byte + len(FLAGS)]
-        theta, theta_dot, w_mid, t, torque, voltage, omega_ref, *terms = self._pick(v.tolist())
-        return {
-            "theta": theta, "theta_dot": theta_dot, "q": v[self._q_rows].copy(), "q_dot": v[self._q_dot_rows].copy(),
-            "w_mid": w_mid, "t": t, "torque": torque, "voltage": voltage, "saturated": f[FLAG.saturated] == 1,
-            "reward_terms": dict(zip(REWARD_TERMS, terms)),
-            "diverged": f[FLAG.diverged] == 1, "failure": f[FLAG.failure] == 1, "omega_ref": omega_ref,
-        }
+        values = np.frombuffer(out, np.float64, count=self._core.info_rows)
+        return self._info_plan.single(values, out[self._flags_byte:self._flags_byte + len(FLAGS)])
 
     def render(self):
         if self.render_mode is None:
@@ -168,7 +171,8 @@ class _SliderCrankBase(CoreAttributes, gym.Env):
             self._viewer = None
 
 
-class SliderCrankEnv(_SliderCrankBase, gym.Env):
+@with_tables
+class SliderCrankEnv(SliderCrankBase, gym.Env):
     r"""
     ## Description
 
@@ -228,22 +232,21 @@ class SliderCrankEnv(_SliderCrankBase, gym.Env):
 
     ## Rewards
 
-    With a = the clipped action, a⁻ the previous one, w_scale = l/15 (20 mm):
+    r = −Σ_i w_i term_i over the terms below, with a the clipped action, a⁻ the previous
+    one, w_scale = l/15 (20 mm); ``reward_weights`` sets the weights w_i:
 
-        r = −( w_v (w(l/2)/w_scale)² + w_t |θ̇ − ω_ref|/ω_ref + w_e mean_j a_j² + w_r mean_j ((a_j − a⁻_j)/2)² )
+    {reward_table}
 
-    Default weights w_v = 1, w_t = 3, w_e = 0.05, w_r = 0.05 (``reward_weights``). The
-    reward is 0 at perfect control; the open-loop rod at constant 0.4 ω1 costs about 0.3
-    per step. Each term is at most about 1 in normal operation (vibration at most 2.25
-    before failure, tracking 1 with the crank stopped, effort and rate at most 1).
-    Tracking is the absolute, not the squared, relative speed error: the vibration grows
-    about like ω⁵ near 0.4 ω1 (the 2ω resonance lies at 0.5 ω1), and a squared error would
-    always pay the agent to run slow; with weight 3 it does not. On a terminating step
-    (failure or divergence) the reward is −c_fail max(K − k + 1, 1), k the step number and
-    K = 5 s / dt = 500 the default episode length, with c_fail = 2.25 w_v + w_t + w_e + w_r
-    = 5.35 the worst cost of a surviving step: failing never pays within 5 s. The
-    unweighted terms are in ``info["reward_terms"]`` ("vibration", "tracking", "effort",
-    "rate").
+    The reward is 0 at perfect control; the open-loop rod at constant 0.4 ω1 costs about
+    0.3 per step. Each term is at most about 1 in normal operation (the last column: the
+    worst value short of failure; tracking 1 with the crank stopped). Tracking is the
+    absolute, not the squared, relative speed error: the vibration grows about like ω⁵
+    near 0.4 ω1 (the 2ω resonance lies at 0.5 ω1), and a squared error would always pay
+    the agent to run slow; with weight 3 it does not. On a terminating step (failure or
+    divergence) the reward is −c_fail max(K − k + 1, 1), k the step number and K = 5 s / dt
+    = 500 the default episode length, with c_fail = Σ_i w_i worst_i the worst cost of a
+    surviving step ({c_fail} with the default weights): failing never pays within 5 s.
+    The unweighted terms are in ``info["reward_terms"]``, one entry per row of the table.
 
     ## Starting State
 
@@ -275,20 +278,7 @@ class SliderCrankEnv(_SliderCrankBase, gym.Env):
 
     The true physical state and the step's terms (SI), from ``reset`` and every ``step``:
 
-    | Key            | Value                                                     | Unit   |
-    |----------------|-----------------------------------------------------------|--------|
-    | theta          | crank angle θ (not wrapped)                               | rad    |
-    | theta_dot      | crank speed θ̇                                            | rad/s  |
-    | q, q_dot       | modal amplitudes and velocities, arrays (n,)              | m, m/s |
-    | w_mid          | mid-span deflection w(l/2)                                | m      |
-    | t              | time since the episode's start                            | s      |
-    | torque         | motor torque applied over the step                        | N m    |
-    | voltage        | piezo voltage applied over the step                       | V      |
-    | omega_ref      | the episode's reference speed                             | rad/s  |
-    | reward_terms   | dict: "vibration", "tracking", "effort", "rate" (unweighted) | -   |
-    | saturated      | an action was outside the box (clipped)                   | bool   |
-    | failure        | terminated by the deflection bound                        | bool   |
-    | diverged       | terminated by numerical divergence                        | bool   |
+    {info_table}
 
     The info is a ``dict`` whose entries are built when it is first read (it holds a copy
     of the step's outputs, so later steps do not change it): building them costs more than
@@ -315,14 +305,16 @@ class SliderCrankEnv(_SliderCrankBase, gym.Env):
     - ``obs_noise`` (0): noise standard deviation, in observation units.
     - ``action_delay`` (0): actions act this many control steps late (zeros before).
     - ``start`` ("at_speed" | "rest"), ``initial_deflection`` (1e-3 m).
-    - ``observation`` ("state" | "sensors"), ``reward_weights`` ({"vibration", "tracking",
-      "effort", "rate"}), ``dt`` (0.01 s), ``render_mode`` (None | "rgb_array" | "human").
+    - ``observation`` ("state" | "sensors"), ``reward_weights`` ({term: weight}, the terms
+      of the reward table), ``dt`` (0.01 s), ``render_mode`` (None | "rgb_array" | "human").
 
     Actions must be finite: NaN or inf raises ``ValueError``.
 
     ## Version History
 
-    * v0: Initial version.
+    * v0: Initial version. The episode's reference speed in rad/s is
+      ``env.unwrapped.omega_ref_rad_s`` (formerly ``omega_ref``, the name of the argument
+      in units of ω1); ``info["omega_ref"]`` is unchanged.
 
     ## Example
 
@@ -338,14 +330,15 @@ class SliderCrankEnv(_SliderCrankBase, gym.Env):
     >>> obs, reward, terminated, truncated, info = env.step(np.array([0.2, 1.5], dtype=np.float32))
     >>> round(info["torque"], 6), info["voltage"], info["saturated"]
     (0.2, 1000.0, True)
-    >>> sorted(info["reward_terms"])
-    ['effort', 'rate', 'tracking', 'vibration']
+    >>> round(info["reward_terms"]["effort"], 6), round(info["reward_terms"]["rate"], 6)
+    (0.52, 0.13)
     """
 
     _task = V0
 
 
-class SliderCrankConstantSpeedEnv(_SliderCrankBase, gym.Env):
+@with_tables
+class SliderCrankConstantSpeedEnv(SliderCrankBase, gym.Env):
     r"""
     ## Description
 
@@ -393,14 +386,15 @@ class SliderCrankConstantSpeedEnv(_SliderCrankBase, gym.Env):
 
     ## Rewards
 
-    With a the clipped action, a⁻ the previous one, w_scale = l/15 (20 mm):
+    r = −Σ_i w_i term_i over the terms below (the one action a, clipped, a⁻ the previous
+    one, w_scale = l/15, 20 mm); ``reward_weights`` sets the weights w_i of the terms that
+    have one (there is no tracking term, ``info["reward_terms"]["tracking"]`` is 0):
 
-        r = −( w_v (w(l/2)/w_scale)² + w_e a² + w_r ((a − a⁻)/2)² )
+    {reward_table}
 
-    Default weights w_v = 1, w_e = 0.05, w_r = 0.05 (``reward_weights``; there is no
-    tracking term, ``info["reward_terms"]["tracking"]`` is 0). 0 at perfect control,
-    about −0.3 per step open loop at 0.4 ω1. A terminating step gives −c_fail max(K − k + 1,
-    1) with c_fail = 2.25 w_v + w_e + w_r = 2.35 and K = 5 s / dt = 500.
+    0 at perfect control, about −0.3 per step open loop at 0.4 ω1. A terminating step
+    gives −c_fail max(K − k + 1, 1) with c_fail = Σ_i w_i worst_i ({c_fail} with the
+    default weights) and K = 5 s / dt = 500.
 
     ## Starting State
 
@@ -420,7 +414,9 @@ class SliderCrankConstantSpeedEnv(_SliderCrankBase, gym.Env):
 
     The keys of ``SliderCrank-v0``'s info (built on first read), where ``torque`` is the
     torque that imposes the speed (period mean), ``omega_ref`` the prescribed speed and
-    ``reward_terms["tracking"]`` is 0.
+    ``reward_terms["tracking"]`` is 0:
+
+    {info_table}
 
     ## Arguments
 
@@ -430,7 +426,9 @@ class SliderCrankConstantSpeedEnv(_SliderCrankBase, gym.Env):
 
     ## Version History
 
-    * v0: Initial version.
+    * v0: Initial version. The episode's prescribed speed in rad/s is
+      ``env.unwrapped.omega_ref_rad_s`` (formerly ``omega_ref``, the name of the argument
+      in units of ω1); ``info["omega_ref"]`` is unchanged.
 
     ## Example
 

@@ -15,6 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .._jit import JIT
 from ..physics import SliderCrankModel, advance, substeps
 
 #: Settling time in decay times of mode 1, 1/(ζ ω1); capped at MAX_SETTLE seconds.
@@ -84,7 +85,7 @@ class SteadyOrbits:
         return out
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
+@njit(**JIT)
 def orbit_state(table, w_lo, w_hi, omega, theta, out):
     """Bilinear interpolation of ``table`` (G speeds from w_lo to w_hi, M angles over one
     revolution, 2n states) at (omega, theta) into ``out``; speeds outside are clamped."""

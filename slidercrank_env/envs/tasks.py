@@ -9,9 +9,10 @@ package reads the declarations.
     r = -sum_i w_i term_i,   or on failure / divergence   r = -c_fail max(K - k + 1, 1)
 
 with ``c_fail = sum_i w_i WORST[i]`` (the worst cost of a surviving step). The term
-names give the info's ``reward_terms`` keys, the rows of the step's outputs and the slots
-of the weights; ``DEFAULT_WEIGHTS`` gives the valid ``reward_weights`` keys of each task
-(docs/model.md and the env docstrings give the why).
+names (``TERM_FORMULAS``) give the info's ``reward_terms`` keys, the rows of the step's
+outputs, the slots of the weights and the rows of the env docstrings' reward tables
+(:func:`reward_table`); ``DEFAULT_WEIGHTS`` gives the valid ``reward_weights`` keys of
+each task (docs/model.md and the env docstrings give the why).
 
 **Termination.** An episode fails when the rod's mid-span deflection leaves the
 small-deflection bound |w(l/2)| > l / 10 (:func:`failure`); it also ends when the state
@@ -34,8 +35,8 @@ speed ω_ref. :class:`ObservationLayout` declares the channels (names, bounds, d
 compiled step calls it and :meth:`ObservationLayout.encode` wraps it.
 
 **Compiled code.** The functions below are compiled into the environments' one step
-kernel (:mod:`slidercrank_env.envs.core`). The reward and termination functions read the
-envs' quantities by name from the state-major table ``W`` (``W[r.w_mid, b]``: row
+kernel (:mod:`slidercrank_env.envs.step`). The reward and termination functions read the
+envs' quantities by name from the state-major ``table`` (``table[r.w_mid, b]``: row
 ``r.w_mid`` of :class:`~.arena.Rows`, column ``b`` = env ``b``) and the configuration
 through ``task`` (:class:`Task`); :func:`encode_columns` reads the state from the columns
 of the same table. Each loops over the envs with a branch-free body, so that the loops
@@ -52,18 +53,24 @@ from enum import IntEnum
 import numpy as np
 from numba import njit
 
+from .._jit import INLINE, JIT
+
 V0 = "SliderCrank-v0"
 CONSTANT_SPEED = "SliderCrankConstantSpeed-v0"
-
-JIT = dict(cache=True, error_model="numpy", nogil=True)
-INLINE = dict(JIT, inline="always")
 
 # ---------------------------------------------------------------------------------------
 # Reward
 # ---------------------------------------------------------------------------------------
 
-#: The reward terms, in the order of their output rows and of ``info["reward_terms"]``.
-REWARD_TERMS = ("vibration", "tracking", "effort", "rate")
+#: The reward terms, in the order of their output rows and of ``info["reward_terms"]``:
+#: name -> its unweighted value per step (a the clipped action, a⁻ the previous step's).
+TERM_FORMULAS = {
+    "vibration": "(w(l/2) / w_scale)²",
+    "tracking": "abs(θ̇ − ω_ref) / ω_ref (0 with the crank speed prescribed)",
+    "effort": "mean_j a_j²",
+    "rate": "mean_j ((a_j − a⁻_j) / 2)²",
+}
+REWARD_TERMS = tuple(TERM_FORMULAS)
 #: Offset of each term's row from ``r.terms``.
 TERM = IntEnum("TERM", [(name, i) for i, name in enumerate(REWARD_TERMS)])
 
@@ -82,8 +89,21 @@ W_FAIL_PER_LENGTH = 0.1
 #: the crank stopped, full actions, a full swing of the actions.
 WORST = {"vibration": (W_FAIL_PER_LENGTH / W_SCALE_PER_LENGTH) ** 2, "tracking": 1.0, "effort": 1.0, "rate": 1.0}
 
-#: The configuration the functions read (:func:`~slidercrank_env.envs.core.task_of` fills it).
+#: The configuration the functions read (:func:`~slidercrank_env.envs.step.task_of` fills it).
 Task = namedtuple("Task", ("tracking", "n_actions", "w_scale", "w_fail", "c_fail", "penalty_steps", "weights"))
+
+
+def reward_table(task: str) -> str:
+    """The reward terms of ``task`` as the rows of a table: name, unweighted value, default
+    weight ("-": not a term of the task) and worst value (:data:`WORST`)."""
+    weights = DEFAULT_WEIGHTS[task]
+    rows = [("Term", "Value per step", "Default weight", "Worst before failure")]
+    rows += [(name, formula, f"{weights[name]:g}" if name in weights else "-", f"{WORST[name]:g}")
+             for name, formula in TERM_FORMULAS.items()]
+    widths = [max(len(row[c]) for row in rows) for c in range(4)]
+    lines = ["| " + " | ".join(cell.ljust(w) for cell, w in zip(row, widths)) + " |" for row in rows]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)
 
 
 def worst_step_cost(weights: dict) -> float:
@@ -95,40 +115,36 @@ def worst_step_cost(weights: dict) -> float:
 
 
 @njit(**INLINE)
-def reward_terms(W, r, task, b0, b1):
-    """The unweighted terms of the envs b0 <= b < b1 into their rows ``r.terms + TERM.<name>``:
-
-    - vibration (w(l/2) / w_scale)²;
-    - tracking |θ̇ − ω_ref| / ω_ref (SliderCrank-v0; 0 with the crank speed prescribed);
-    - effort mean_j a_j², a the clipped action;
-    - rate mean_j ((a_j − a⁻_j) / 2)², a⁻ the previous step's action."""
+def reward_terms(table, r, task, b0, b1):
+    """The unweighted terms of the envs b0 <= b < b1 (:data:`TERM_FORMULAS`) into their rows
+    ``r.terms + TERM.<name>``."""
     vibration, tracking = r.terms + TERM.vibration, r.terms + TERM.tracking
     effort, rate = r.terms + TERM.effort, r.terms + TERM.rate
     for b in range(b0, b1):
-        W[vibration, b] = (W[r.w_mid, b] / task.w_scale) ** 2
-        om = W[r.omega_ref, b]
-        W[tracking, b] = abs(W[r.theta_dot, b] - om) / om if task.tracking else 0.0
-        W[effort, b] = 0.0
-        W[rate, b] = 0.0
+        table[vibration, b] = (table[r.w_mid, b] / task.w_scale) ** 2
+        om = table[r.omega_ref, b]
+        table[tracking, b] = abs(table[r.theta_dot, b] - om) / om if task.tracking else 0.0
+        table[effort, b] = 0.0
+        table[rate, b] = 0.0
     for j in range(task.n_actions):
         for b in range(b0, b1):
-            a = W[r.action + j, b]
-            d = 0.5 * (a - W[r.action_before + j, b])
-            W[effort, b] += a * a
-            W[rate, b] += d * d
+            a = table[r.action + j, b]
+            d = 0.5 * (a - table[r.action_before + j, b])
+            table[effort, b] += a * a
+            table[rate, b] += d * d
     for b in range(b0, b1):
-        W[effort, b] /= task.n_actions
-        W[rate, b] /= task.n_actions
+        table[effort, b] /= task.n_actions
+        table[rate, b] /= task.n_actions
 
 
 @njit(**INLINE)
-def reward(W, r, task, b, ended):
+def reward(table, r, task, b, ended):
     """Env b's reward from its terms: the weighted cost, or the failure penalty if the step
     ``ended`` the episode by failure or divergence."""
     cost = 0.0
     for k in range(len(REWARD_TERMS)):
-        cost += task.weights[k] * W[r.terms + k, b]
-    left = task.penalty_steps - W[r.steps, b] + 1.0
+        cost += task.weights[k] * table[r.terms + k, b]
+    left = task.penalty_steps - table[r.steps, b] + 1.0
     penalty = -task.c_fail * (left if left > 1.0 else 1.0)
     return penalty if ended else -cost
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from operator import itemgetter
 from typing import Any
 
 import numpy as np
@@ -16,14 +15,13 @@ from .arena import FLAG
 from .attributes import CoreAttributes
 from .config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, V0, env_config
 from .core import BatchCore
-from .info import INFO_KEYS, TERM_KEYS, lazy_info
+from .info import STACKED_KEYS, InfoPlan, lazy_info
 from .single import check_render_mode
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
-_LAZY_KEYS = frozenset(INFO_KEYS + tuple("_" + k for k in INFO_KEYS))
 
 
-class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
+class SliderCrankVectorBase(CoreAttributes, VectorEnv):
     """Shared implementation of the vector envs; see the subclasses. They name ``VectorEnv``
     among their direct bases again: skrl's ``wrap_env`` detects Gymnasium by those."""
 
@@ -45,30 +43,23 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._action_shape = (self.num_envs, lay.n_actions)
-        every = np.ones(self.num_envs, dtype=np.bool_)
-        every.flags.writeable = False
-        self._info_template = dict.fromkeys(INFO_KEYS)
-        self._info_template.update(dict.fromkeys(["_" + k for k in INFO_KEYS], every))
-        self._terms_template = dict.fromkeys(TERM_KEYS)
-        self._terms_template.update(dict.fromkeys(["_" + k for k in TERM_KEYS], every))
+        self._every = np.ones(self.num_envs, dtype=np.bool_)
+        self._every.flags.writeable = False
         self._started = False
-        r = core.rows
-        self._reward_row = r.reward
-        self._q_rows, self._q_dot_rows = slice(r.q, r.theta_dot), slice(r.q_dot, r.torque)
-        self._pick_values = itemgetter(r.theta, r.theta_dot, r.w_mid, r.t, r.torque, r.voltage, r.omega_ref)
-        self._terms_rows = slice(r.terms, r.terms + len(TERM_KEYS))
-        self._pick_flags = itemgetter(FLAG.saturated, FLAG.diverged, FLAG.failure)
+        self._reward_row = core.rows.reward
+        self._info_plan = InfoPlan(core.rows, core.n)
 
     # ----- contract attributes -----------------------------------------------------
     @property
-    def omega_ref(self) -> np.ndarray:
-        """Reference / prescribed crank speed of each env's episode [rad/s], shape (num_envs,)."""
-        return self._core.W[self._core.rows.omega_ref].copy()
+    def omega_ref_rad_s(self) -> np.ndarray:
+        """Reference / prescribed crank speed of each env's episode [rad/s], shape (num_envs,),
+        ``info["omega_ref"]`` (the ``omega_ref`` argument counts in ω1)."""
+        return self._core.table[self._core.rows.omega_ref].copy()
 
     @property
     def states(self) -> np.ndarray:
         """Physical states, shape (num_envs, 2N), SI (a copy)."""
-        return self._core.W[:self._core.rows.torque].T.copy()
+        return self._core.table[:self._core.rows.torque].T.copy()
 
     def episode_params(self, index: int) -> SliderCrankParams:
         return self._core.episode_params(index)
@@ -91,7 +82,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         self._core.reset(index, self.np_random)
         self._started = True
         core = self._core
-        return core.obs.copy(), self._lazy_info(core.outputs.copy(), core.Bo.copy())
+        return core.obs.copy(), self._lazy_info(core.outputs.copy(), core.flags.copy())
 
     def step(self, actions):
         """Step every env. Autoreset ``AutoresetMode.NEXT_STEP``: an env that terminated
@@ -105,31 +96,20 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
             a = self._core.flat_action(a, self._action_shape)
         core = self._core
         core.step(a.ravel(), self._np_random)
-        values, flags = core.outputs.copy(), core.Bo.copy()
+        values, flags = core.outputs.copy(), core.flags.copy()
         return (core.obs.copy(), values[self._reward_row], flags[FLAG.terminated], flags[FLAG.truncated],
                 self._lazy_info(values, flags))
 
     def _lazy_info(self, values: np.ndarray, flags: np.ndarray):
         """The info of a step from fresh copies of the core's output rows and flags."""
-        return lazy_info(_LAZY_KEYS, self._info, (values, flags), "diverged", flags[FLAG.diverged])
+        return lazy_info(STACKED_KEYS, self._info, (values, flags), "diverged", flags[FLAG.diverged])
 
     def _info(self, outputs: tuple[np.ndarray, np.ndarray]) -> dict:
         """Stacked info (Gymnasium's vector convention: key -> array over envs, and a
         boolean mask ``_key``, here always all True and shared read-only) from fresh
         copies ``outputs = (v, f)`` of the core's output rows and flags (the entries of the
         step's :class:`~slidercrank_env.envs.info.LazyInfo`)."""
-        v, f = outputs
-        theta, theta_dot, w_mid, t, torque, voltage, omega_ref = self._pick_values(v)
-        terms = self._terms_template.copy()  # masks in place; assigning keeps the key order
-        for name, row in zip(TERM_KEYS, v[self._terms_rows]):
-            terms[name] = row
-        info = self._info_template.copy()
-        info["theta"], info["theta_dot"] = theta, theta_dot
-        info["q"], info["q_dot"] = v[self._q_rows].T, v[self._q_dot_rows].T
-        info["w_mid"], info["t"], info["torque"], info["voltage"] = w_mid, t, torque, voltage
-        info["saturated"], info["diverged"], info["failure"] = self._pick_flags(f)
-        info["reward_terms"], info["omega_ref"] = terms, omega_ref
-        return info
+        return self._info_plan.stacked(*outputs, self._every)
 
     def render(self):
         """Frames of every env (a tuple of (H, W, 3) uint8 arrays) with render_mode="rgb_array"."""
@@ -140,7 +120,7 @@ class _SliderCrankVectorBase(CoreAttributes, VectorEnv):
         return tuple(frame_of_core(self._core, b) for b in range(self.num_envs))
 
 
-class SliderCrankVectorEnv(_SliderCrankVectorBase, VectorEnv):
+class SliderCrankVectorEnv(SliderCrankVectorBase, VectorEnv):
     """
     ## Description
 
@@ -193,7 +173,7 @@ class SliderCrankVectorEnv(_SliderCrankVectorBase, VectorEnv):
     _task = V0
 
 
-class SliderCrankConstantSpeedVectorEnv(_SliderCrankVectorBase, VectorEnv):
+class SliderCrankConstantSpeedVectorEnv(SliderCrankVectorBase, VectorEnv):
     """
     ## Description
 

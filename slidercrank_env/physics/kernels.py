@@ -26,15 +26,13 @@ import numpy as np
 from numba import njit
 from numba.extending import overload
 
-from ._numba import STACK_BYTES, any_layout, carve, fixed_tuple, keep_alive, stack_empty, unmanaged  # noqa: F401 (toolkit)
+from .._jit import INLINE, JIT, STACK_BYTES, any_layout, keep_alive, stack_empty, unmanaged
 
 PS_R, PS_L, PS_LAM, PS_RHOA, PS_MS, PS_IC, PS_MMODE, PS_G, PS_MCRC, PS_CTH, PS_AXIAL = range(11)
 PS_SIZE = 11
 PM_A, PM_B, PM_OMEGA, PM_ZETA, PM_GAIN, PM_KAPPA, PM_MID = range(7)
 PM_SIZE = 7
 
-JIT = dict(cache=True, error_model="numpy", nogil=True)
-INLINE = dict(JIT, inline="always")
 BLOCK = 256  # columns per pass: keeps the stage temporaries in L1/L2
 
 # Rows of the per-stage scratch array T, in docs/model.md's symbols (§2, §5):
@@ -386,24 +384,24 @@ def derivative(Y, cs, tau, volt, prescribed, ps, pm, T, M, h, F, acc, dY, dcs):
 
 
 @njit(**INLINE)
-def scratch_columns(W, B):
-    """Columns per pass of :func:`rk4_run` over B states of W = 2N rows: at most
+def scratch_columns(n_rows, B):
+    """Columns per pass of :func:`rk4_run` over B states of n_rows = 2N rows: at most
     :data:`BLOCK`, and few enough that the :func:`scratch` arrays fit in :data:`STACK_BYTES`."""
-    N = W // 2
-    per_column = 8 * (6 * W + 12 + T_SIZE + N * N + 3 * N + 1)
+    N = n_rows // 2
+    per_column = 8 * (6 * n_rows + 12 + T_SIZE + N * N + 3 * N + 1)
     return max(1, min(B, BLOCK, STACK_BYTES // per_column))
 
 
 @njit(**INLINE)
-def scratch(W, nb_max):
+def scratch(n_rows, nb_max):
     """The stage arrays of :func:`rk4_run` for blocks of up to nb_max columns of states
-    with W = 2N rows, on the caller's stack (:func:`stack_empty`; nb_max from
+    with n_rows = 2N rows, on the caller's stack (:func:`stack_empty`; nb_max from
     :func:`scratch_columns`). Separate arrays on purpose: carving them from one buffer
     hides from LLVM that they do not overlap and halves the speed of the stage loops."""
-    N = W // 2
+    N = n_rows // 2
     f8 = np.float64
-    return (stack_empty((W, nb_max), f8), stack_empty((2, nb_max), f8), stack_empty((W, nb_max), f8),
-            stack_empty((2, nb_max), f8), stack_empty((4, W, nb_max), f8), stack_empty((4, 2, nb_max), f8),
+    return (stack_empty((n_rows, nb_max), f8), stack_empty((2, nb_max), f8), stack_empty((n_rows, nb_max), f8),
+            stack_empty((2, nb_max), f8), stack_empty((4, n_rows, nb_max), f8), stack_empty((4, 2, nb_max), f8),
             stack_empty((T_SIZE, nb_max), f8), stack_empty((N, N, nb_max), f8), stack_empty((N, nb_max), f8),
             stack_empty((N, nb_max), f8), stack_empty((N, nb_max), f8), stack_empty((nb_max,), f8))
 
@@ -445,9 +443,9 @@ def _rk4_steps(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, physics)
 
 @njit(**INLINE)
 def _rk4_on_stack(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, Btot):
-    W = Y.shape[0]
-    _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot,
-                scratch(W, scratch_columns(W, Btot)))
+    n_rows = Y.shape[0]
+    _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, n_rows, Btot,
+                scratch(n_rows, scratch_columns(n_rows, Btot)))
 
 
 @njit(**JIT)
@@ -484,8 +482,8 @@ def rk4_steps_one(Y, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out):
 
 
 @njit(**INLINE)
-def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W, Btot, work):
-    """The RK4 periods of the Btot states Y (W rows), in blocks of the columns of ``work``."""
+def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, n_rows, Btot, work):
+    """The RK4 periods of the Btot states Y (n_rows rows), in blocks of the columns of ``work``."""
     hs = dt / n_sub
     y, cs, yt, ct, k, kc, T, M, h, F, acc, tq = work
     nb_max = min(BLOCK, Btot, y.shape[1])
@@ -498,7 +496,7 @@ def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W,
         tauv = tau[b0:b0 + nb]
         voltv = volt[b0:b0 + nb]
         psv, pmv = ps_columns(ps, b0, b0 + nb), pm_columns(pm, b0, b0 + nb)
-        for j in range(W):
+        for j in range(n_rows):
             for b in range(nb):
                 yv[j, b] = Y[j, b0 + b]
         for b in range(nb):
@@ -510,7 +508,7 @@ def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W,
                 ys, cs_s = yv, csv  # stage 1 evaluates at the step's start
                 if st > 0:
                     f = hs if st == 3 else 0.5 * hs
-                    for j in range(W):
+                    for j in range(n_rows):
                         for b in range(nb):
                             ytv[j, b] = yv[j, b] + f * kv[st - 1, j, b]
                     for j in range(2):
@@ -522,13 +520,13 @@ def _rk4_blocks(Y, cs0, tau, volt, dt, n_sub, prescribed, ps, pm, torque_out, W,
                     wgt = 1.0 if (st == 0 or st == 3) else 2.0
                     for b in range(nb):
                         tq[b] += wgt * accv[0, b]
-            for j in range(W):
+            for j in range(n_rows):
                 for b in range(nb):
                     yv[j, b] += hs / 6.0 * (kv[0, j, b] + 2.0 * kv[1, j, b] + 2.0 * kv[2, j, b] + kv[3, j, b])
             for j in range(2):
                 for b in range(nb):
                     csv[j, b] += hs / 6.0 * (kcv[0, j, b] + 2.0 * kcv[1, j, b] + 2.0 * kcv[2, j, b] + kcv[3, j, b])
-        for j in range(W):
+        for j in range(n_rows):
             for b in range(nb):
                 Y[j, b0 + b] = yv[j, b]
         for b in range(nb):

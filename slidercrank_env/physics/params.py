@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import unexpected_keywords_message
+
 STEEL_DENSITY = 7850.0  # kg/m^3, paper Table 1
 PAPER_ROD_RADIUS = 0.02  # m, Table 1's H read in SI (see docs/model.md §11)
 
@@ -210,17 +212,6 @@ def _reject_unknown(keys, caller: str, error: type[Exception] = TypeError) -> No
     unknown = sorted(set(keys) - _FIELD_NAMES)
     if unknown:
         raise error(unexpected_keywords_message(caller, unknown, sorted(_FIELD_NAMES)))
-
-
-def unexpected_keywords_message(caller: str, unknown, valid) -> str:
-    """``f() got an unexpected keyword argument 'x'; valid: [...]``, as Python words it.
-
-    >>> unexpected_keywords_message("f", ["x"], ["a", "b"])
-    "f() got an unexpected keyword argument 'x'; valid: ['a', 'b']"
-    """
-    names = ", ".join(repr(k) for k in unknown)
-    noun = "an unexpected keyword argument" if len(unknown) == 1 else "unexpected keyword arguments"
-    return f"{caller}() got {noun} {names}; valid: {list(valid)}"
 
 
 def _validate(p: SliderCrankParams) -> None:

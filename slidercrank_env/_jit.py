@@ -1,16 +1,23 @@
-"""numba plumbing of the kernels: stack arrays, arrays carved from a buffer, views without
-reference counts, fixed-size tuples, the one-line notice on stderr while compiling, and a
-linear-time copy of inlined code for numba's inliner (:class:`_ScopeSharingCopy`).
+"""The compile toolkit of the package's numba code: the options every compiled function
+is built with (:data:`JIT`, :data:`INLINE`), stack arrays, arrays carved from a buffer,
+views without reference counts, fixed-size tuples, the one-line notice on stderr while
+compiling, and a linear-time copy of inlined code for numba's inliner
+(:class:`_ScopeSharingCopy`).
 
-Each is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled form
-inlined into its caller: an intrinsic (:func:`_intrinsic_with_python`) or, for ``fixed_tuple``, an
-overload. Nothing here knows the physics.
+Each helper is a plain Python function (what ``NUMBA_DISABLE_JIT`` runs) with a compiled
+form inlined into its caller: an intrinsic (:func:`_intrinsic_with_python`) or, for
+``fixed_tuple``, an overload. Nothing here knows the physics or the tasks. The inliner
+patch and the intrinsics reach into numba's internals, so the numba dependency is pinned
+to the tested minor versions (tests/test_jit.py names the internals and fails if they move).
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import sys
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 from numba import types
@@ -19,6 +26,12 @@ from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
 from numba.np.unsafe.ndarray import to_fixed_tuple
+
+#: The options of every compiled function: cached on disk, numpy's error model (no
+#: ZeroDivisionError checks in the loops), the GIL released.
+JIT = dict(cache=True, error_model="numpy", nogil=True)
+#: :data:`JIT` for a function compiled into each caller (numba's IR inliner).
+INLINE = dict(JIT, inline="always")
 
 #: Most stack memory the stage arrays of one pass may take.
 STACK_BYTES = 128 * 1024
@@ -184,6 +197,51 @@ any_layout = _intrinsic_with_python(_retyped_any_layout, any_layout)
 keep_alive = _intrinsic_with_python(_use, keep_alive)
 
 
+PACKAGE = __name__.rpartition(".")[0]
+
+
+def _module_of(value) -> str | None:
+    """The name of the module that defines ``value`` (a module's own name for a module)."""
+    name = value.__name__ if isinstance(value, ModuleType) else getattr(value, "__module__", None)
+    return name if isinstance(name, str) else None
+
+
+def _uses_numba(module: ModuleType) -> bool:
+    """Whether ``module`` holds anything of numba's (``njit``, ``overload``, ``types``, ...):
+    the mark of a module that defines compiled code."""
+    return any((_module_of(v) or "").split(".")[0] == "numba" for v in vars(module).values())
+
+
+def compiled_dependencies(name: str) -> list[ModuleType]:
+    """The package's modules, other than ``name``, whose compiled code the kernels of the
+    module ``name`` may embed: those it reaches through the names it imports, directly or
+    through each other, and that define compiled code (:func:`_uses_numba`); by name."""
+    root = sys.modules[name]
+    seen, todo = {name}, [root]
+    while todo:
+        for value in list(vars(todo.pop()).values()):
+            other = _module_of(value)
+            if other and other not in seen and other.startswith(PACKAGE + ".") and other in sys.modules:
+                seen.add(other)
+                todo.append(sys.modules[other])
+    return [sys.modules[m] for m in sorted(seen - {name}) if _uses_numba(sys.modules[m])]
+
+
+def dependency_stamp(name: str) -> int:
+    """A hash of the source of :func:`compiled_dependencies` of the module ``name``.
+
+    numba's cache tracks only the file of a compiled function, not the code it inlines or
+    calls from other modules; a kernel that holds the stamp in its closure is cached under
+    it, so that a change in those modules recompiles it instead of running stale code."""
+    digest = hashlib.sha256()
+    for module in compiled_dependencies(name):
+        try:
+            digest.update(Path(module.__file__).read_bytes())
+        except (OSError, TypeError):  # no source file (e.g. a zip install): numba cannot cache anyway
+            digest.update(module.__name__.encode())
+    return int(digest.hexdigest()[:15], 16)
+
+
 class _CompileNotice(event.Listener):
     """Prints one line on stderr when this package's kernels start compiling (a numba cache
     miss: the first use on a machine, or after a change of the source), once per process."""
@@ -230,6 +288,9 @@ class _ScopeSharingCopy:
 
 
 def _install_scope_sharing_copy() -> None:
+    """Route the block copies of ``InlineWorker.inline_ir`` through :class:`_ScopeSharingCopy`:
+    numba's inliner copies the callee's blocks with ``copy.deepcopy``, looked up as the global
+    ``copy`` of ``numba.core.inline_closurecall``, which this replaces."""
     worker = inline_closurecall.InlineWorker
     if getattr(worker.inline_ir, "_shares_scope_copies", False):
         return
@@ -244,6 +305,7 @@ def _install_scope_sharing_copy() -> None:
             shim.memos = outer
 
     inline_ir._shares_scope_copies = True
+    inline_ir.__wrapped__ = original
     inline_closurecall.copy = shim
     worker.inline_ir = inline_ir
 
