@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import importlib.util
+import re
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -200,30 +202,47 @@ keep_alive = _intrinsic_with_python(_use, keep_alive)
 PACKAGE = __name__.rpartition(".")[0]
 
 
-def _module_of(value) -> str | None:
-    """The name of the module that defines ``value`` (a module's own name for a module)."""
-    name = value.__name__ if isinstance(value, ModuleType) else getattr(value, "__module__", None)
-    return name if isinstance(name, str) else None
-
-
 def _uses_numba(module: ModuleType) -> bool:
     """Whether ``module`` holds anything of numba's (``njit``, ``overload``, ``types``, ...):
     the mark of a module that defines compiled code."""
-    return any((_module_of(v) or "").split(".")[0] == "numba" for v in vars(module).values())
+    for value in list(vars(module).values()):
+        name = value.__name__ if isinstance(value, ModuleType) else getattr(value, "__module__", None)
+        if isinstance(name, str) and name.split(".")[0] == "numba":
+            return True
+    return False
+
+
+_FROM_IMPORT = re.compile(r"^[ \t]*from[ \t]+(\.*[\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)", re.M)
+_IMPORT = re.compile(r"^[ \t]*import[ \t]+([\w., \t]+)", re.M)
+
+
+def _imported(module: ModuleType) -> set[str]:
+    """The package's loaded modules that ``module``'s source imports, anywhere in it (read
+    with a pattern, not parsed: a tenth of the time, and a false find only adds a module)."""
+    try:
+        source = Path(module.__file__).read_text(encoding="utf-8")
+    except (OSError, TypeError):  # no source file (e.g. a zip install)
+        return set()
+    package = module.__spec__.parent if module.__spec__ else module.__name__.rpartition(".")[0]
+    names = set()
+    for base, imported in _FROM_IMPORT.findall(source):
+        base = importlib.util.resolve_name(base, package) if base.startswith(".") else base
+        names.add(base)
+        names.update(f"{base}.{word.split()[0]}" for word in imported.strip("()").split(",") if word.split())
+    for imported in _IMPORT.findall(source):
+        names.update(word.split()[0] for word in imported.split(",") if word.split())
+    return {name for name in names if name.startswith(PACKAGE + ".") and name in sys.modules}
 
 
 def compiled_dependencies(name: str) -> list[ModuleType]:
     """The package's modules, other than ``name``, whose compiled code the kernels of the
-    module ``name`` may embed: those it reaches through the names it imports, directly or
-    through each other, and that define compiled code (:func:`_uses_numba`); by name."""
-    root = sys.modules[name]
-    seen, todo = {name}, [root]
+    module ``name`` may embed: those it imports, directly or through each other, that define
+    compiled code (:func:`_uses_numba`); by name."""
+    seen, todo = {name}, [name]
     while todo:
-        for value in list(vars(todo.pop()).values()):
-            other = _module_of(value)
-            if other and other not in seen and other.startswith(PACKAGE + ".") and other in sys.modules:
-                seen.add(other)
-                todo.append(sys.modules[other])
+        for other in _imported(sys.modules[todo.pop()]) - seen:
+            seen.add(other)
+            todo.append(other)
     return [sys.modules[m] for m in sorted(seen - {name}) if _uses_numba(sys.modules[m])]
 
 

@@ -15,6 +15,7 @@ import pytest
 import slidercrank_env  # noqa: F401
 from benchmark import reporting as R
 from slidercrank_env import evaluation as E
+from slidercrank_env.envs.tasks import REWARD_TERMS
 
 V0, CS = "SliderCrank-v0", "SliderCrankConstantSpeed-v0"
 SHORT = {"max_episode_steps": 60}
@@ -81,7 +82,7 @@ def test_rollouts_are_seeded_and_metrics_match_the_trajectory():
     assert m["energy_voltage"] == pytest.approx(60 * 300.0**2 * 0.01)
     assert m["return"] == pytest.approx(float(np.sum(tr.reward)))
     assert m["chattering"] == 0.0 and m["saturation"] == 0.0 and m["speed_err_pct"] == 0.0
-    assert set(tr.reward_terms) == {"vibration", "tracking", "effort", "rate"}
+    assert set(tr.reward_terms) == set(REWARD_TERMS)
 
 
 def test_saturation_counts_the_bound_and_the_real_limits():

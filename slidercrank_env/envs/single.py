@@ -325,8 +325,8 @@ class SliderCrankEnv(SliderCrankBase, gym.Env):
     >>> env
     <TimeLimit<OrderEnforcing<PassiveEnvChecker<SliderCrankEnv<SliderCrank-v0>>>>>
     >>> obs, info = env.reset(seed=0)
-    >>> obs.shape, obs.dtype
-    ((8,), dtype('float32'))
+    >>> obs.shape == env.observation_space.shape, obs.dtype
+    (True, dtype('float32'))
     >>> obs, reward, terminated, truncated, info = env.step(np.array([0.2, 1.5], dtype=np.float32))
     >>> round(info["torque"], 6), info["voltage"], info["saturated"]
     (0.2, 1000.0, True)

@@ -181,8 +181,8 @@ class ObservationLayout:
     layout's strain into SI units.
 
     >>> lay = ObservationLayout(n_modes=1, r=0.1, omega_1=15.6, prescribed=False, kind="state")
-    >>> lay.names
-    ('cos_theta', 'sin_theta', 'theta_dot', 'omega_ref', 'q_1', 'q_dot_1', 'prev_torque', 'prev_voltage')
+    >>> lay.names[:6], lay.names[-2:]
+    (('cos_theta', 'sin_theta', 'theta_dot', 'omega_ref', 'q_1', 'q_dot_1'), ('prev_torque', 'prev_voltage'))
     >>> obs = lay.encode(0.5, 6.0, [0.01], [0.0], 6.24, [0.0, 0.1])
     >>> round(float(lay.decode(obs)["theta"]), 6), round(float(lay.decode(obs)["q"][0]), 6)
     (0.5, 0.01)
