@@ -1,30 +1,33 @@
 """Model-based and practitioner baseline controllers with stable-baselines3's predict protocol.
 
-=============  ========================================================  ==================
-name           controller                                                tasks
-=============  ========================================================  ==================
-``fl``         feedback linearization / computed torque (paper §4.1)     both
-``smc-sign``   sliding mode, sign(s) (paper §4.2, chattering)            constant speed
-``smc-eq``     sliding mode, equivalent control (Filippov, paper)        constant speed
-``smc-bl``     sliding mode, boundary layer sat(s/phi)                   constant speed
-``pi-dvf``     PI crank speed + direct modal velocity feedback           both
-``open-loop``  constant torque, zero voltage                             both
-``mpc``        model-predictive control, OSQP (the ``mpc`` extra)        both
-``optimum``    oracle: the episode's exact optimum under the limits      constant speed
-=============  ========================================================  ==================
+===============  ========================================================  ==============
+name             controller                                                tasks
+===============  ========================================================  ==============
+``fl``           feedback linearization / computed torque (paper §4.1)     both
+``smc-sign``     sliding mode, sign(s) (paper §4.2, chattering)            constant speed
+``smc-eq``       sliding mode, equivalent control (Filippov, paper)        constant speed
+``smc-bl``       sliding mode, boundary layer sat(s/phi)                   constant speed
+``pi-dvf``       PI crank speed + direct modal velocity feedback           both
+``open-loop``    constant torque, zero voltage                             both
+``mpc``          model-predictive control, OSQP (the ``mpc`` extra)        both
+``optimum``      oracle: the episode's lowest RMS w(l/2) under the limits  constant speed
+``best-return``  oracle: the episode's best return under the limits        constant speed
+``reference``    oracle: long-horizon MPC on the episode's true plant      free crank
+===============  ========================================================  ==============
 
-``optimum`` is an oracle (:mod:`baselines.optimum`): it reads the true state of the episode
-through ``bind_episode(env)``, which the evaluation protocol calls after each reset, and is
-listed by :func:`applicable` only with ``oracles=True``. ``mpc`` is registered when
-``baselines/mpc.py`` imports; it needs OSQP at construction.
+``optimum``, ``best-return`` (:mod:`baselines.optimum`) and ``reference``
+(:mod:`baselines.reference`) are oracles, the yardsticks of the gaps: they read the true
+state or plant of the episode through ``bind_episode(env)``, which the evaluation protocol
+calls after each reset, and are listed by :func:`applicable` only with ``oracles=True``.
+``mpc`` and ``reference`` need OSQP (the ``mpc`` extra) at construction.
 
 >>> import baselines
 >>> [n for n in baselines.applicable("SliderCrankConstantSpeed-v0") if n != "mpc"]
 ['fl', 'smc-sign', 'smc-eq', 'smc-bl', 'pi-dvf', 'open-loop']
->>> baselines.applicable("SliderCrankConstantSpeed-v0", oracles=True)[-1]
-'optimum'
+>>> baselines.applicable("SliderCrankConstantSpeed-v0", oracles=True)[-2:]
+['optimum', 'best-return']
 >>> [n for n in baselines.applicable("SliderCrank-v0", oracles=True) if n != "mpc"]
-['fl', 'pi-dvf', 'open-loop']
+['fl', 'pi-dvf', 'open-loop', 'reference']
 """
 
 from __future__ import annotations
@@ -34,14 +37,11 @@ from typing import Any
 
 from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization
-from .optimum import Optimum
+from .mpc import MPC
+from .optimum import BestReturn, Optimum
 from .practitioner import OpenLoop, PIModalVelocityFeedback
+from .reference import Reference
 from .sliding_mode import SlidingMode
-
-try:
-    from .mpc import MPC
-except ModuleNotFoundError:  # baselines/mpc.py not there yet: everything else still works
-    MPC = None
 
 BASELINES: dict[str, tuple[type[Controller], dict[str, Any]]] = {
     "fl": (FeedbackLinearization, {}),
@@ -50,13 +50,14 @@ BASELINES: dict[str, tuple[type[Controller], dict[str, Any]]] = {
     "smc-bl": (SlidingMode, {"variant": "boundary_layer"}),
     "pi-dvf": (PIModalVelocityFeedback, {}),
     "open-loop": (OpenLoop, {}),
+    "mpc": (MPC, {}),
+    "optimum": (Optimum, {}),
+    "best-return": (BestReturn, {}),
+    "reference": (Reference, {}),
 }
-if MPC is not None:
-    BASELINES["mpc"] = (MPC, {})
-BASELINES["optimum"] = (Optimum, {})
 
 #: Policies that read the true episode through ``bind_episode`` rather than observations alone.
-ORACLES = ("optimum",)
+ORACLES = ("optimum", "best-return", "reference")
 
 
 def make(name: str, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any) -> Controller:
@@ -88,4 +89,5 @@ def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, orac
 
 
 __all__ = ["BASELINES", "ORACLES", "make", "applicable", "Controller", "EnvInfo", "describe_env",
-           "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback", "OpenLoop", "Optimum", "MPC"]
+           "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback", "OpenLoop", "Optimum", "BestReturn",
+           "MPC", "Reference"]

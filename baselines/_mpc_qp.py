@@ -20,9 +20,14 @@ converge far more slowly than the decision period allows. The hard bounds
 are ``|a_bar_j + da_j| <= bound``. Variables are scaled (states by ``state_scale``) so that OSQP
 sees entries of order one.
 
-The sparsity pattern depends only on (n_x, n_u, T), the quadratic term only on the weights and
-omega_ref, so the problem is set up once; every solve updates the constraint-matrix values,
-the linear cost and the bounds (:meth:`TrackingQP.solve`).
+Near the end of an episode the horizon reaches past it: the stages after the end are not
+charged (their weights scaled by :data:`AFTER_END`, a regularization that keeps the problem
+strictly convex), so the plan trades nothing for deflections the reward never sees
+(:meth:`TrackingQP.solve`'s ``charged``).
+
+The sparsity pattern depends only on (n_x, n_u, T), the quadratic term only on the weights,
+omega_ref and the charged stages, so the problem is set up once; every solve updates the
+constraint-matrix values, the linear cost and the bounds (:meth:`TrackingQP.solve`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,9 @@ TRACKING_BAND = 0.01
 #: OSQP settings: tolerances well below the cost's sensitivity, polished solutions.
 OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000, "polishing": True, "verbose": False,
                  "warm_starting": True, "check_termination": 10}
+#: Weight factor of a stage after the episode's end (not charged; nonzero to keep the pattern).
+AFTER_END = 1e-9
+
 #: OSQP's status value of a solved problem (solved inaccurate, iteration limits... are failures).
 SOLVED = 1
 
@@ -88,6 +96,7 @@ class TrackingQP:
         self.iu = T * n_x + np.arange(T * n_u).reshape(T, n_u)          # da_0..da_{T-1}
         self.n_z = T * (n_x + n_u)
         self.omega_ref = 1.0
+        self.charged = T
         self._build_constraints()
         self.P = self._hessian()
         self.settings = {**OSQP_SETTINGS, **(settings or {})}
@@ -135,33 +144,44 @@ class TrackingQP:
             H[self.speed_row, self.speed_row] += 2 * self.tracking_weight * g * g
         return H
 
+    @property
+    def stage_scale(self) -> np.ndarray:
+        """(T,) weight factor of each stage: 1 up to the episode's end, :data:`AFTER_END` after."""
+        scale = np.full(self.T, AFTER_END)
+        scale[:self.charged] = 1.0
+        return scale
+
     def _hessian(self) -> sp.csc_matrix:
         n_u, T, w = self.n_u, self.T, self.weights
+        s = self.stage_scale
         P = sp.lil_matrix((self.n_z, self.n_z))
         Hx = self._stage_state_hessian()
         for j in range(T):
-            P[np.ix_(self.ix[j], self.ix[j])] = Hx
+            P[np.ix_(self.ix[j], self.ix[j])] = s[j] * Hx
         e, r = 2 * w.effort / n_u, 2 * w.rate / (4 * n_u)
         for j in range(T):
             for i in range(n_u):
                 k = self.iu[j, i]
-                P[k, k] = e + r * (2.0 if j < T - 1 else 1.0)
+                P[k, k] = (e + r) * s[j] + (r * s[j + 1] if j < T - 1 else 0.0)
                 if j < T - 1:
-                    P[k, self.iu[j + 1, i]] = P[self.iu[j + 1, i], k] = -r
+                    P[k, self.iu[j + 1, i]] = P[self.iu[j + 1, i], k] = -r * s[j + 1]
         return sp.triu(P.tocsc(), format="csc")
 
     # ----- one solve -----------------------------------------------------------------------------
     def solve(self, A: np.ndarray, B: np.ndarray, d: np.ndarray, dx0: np.ndarray, x_bar: np.ndarray,
               a_bar: np.ndarray, a_prev: np.ndarray, bound: np.ndarray, omega_ref: float = 1.0,
-              z0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QPSolution:
+              z0: np.ndarray | None = None, y0: np.ndarray | None = None, charged: int | None = None) -> QPSolution:
         """Solve around the plan (``x_bar`` (T, n_x) after each step, ``a_bar`` (T, n_u)) for the
         steps ``A`` (T, n_x, n_x), ``B`` (T, n_x, n_u) [per physical input], ``d`` (T, n_x), from
         the start deviation ``dx0`` (n_x,); ``bound`` (n_u,) is the action box, ``z0``, ``y0`` a
-        warm start (scaled primal, dual)."""
+        warm start (scaled primal, dual), ``charged`` the stages before the episode's end
+        (default all T)."""
         sx = self.sx
-        if self.tracking and omega_ref != self.omega_ref:
-            self.omega_ref = float(omega_ref)
-            self.solver.update(Px=sp.triu(self._hessian(), format="csc").data)
+        charged = self.T if charged is None else max(1, min(int(charged), self.T))
+        if (self.tracking and omega_ref != self.omega_ref) or charged != self.charged:
+            self.omega_ref = float(omega_ref) if self.tracking else self.omega_ref
+            self.charged = charged
+            self.solver.update(Px=self._hessian().data)
         At = A / sx[None, :, None] * sx[None, None, :]
         Bt = B / sx[None, :, None] * self.limits[None, None, :]
         rhs = d / sx[None, :]
@@ -184,16 +204,17 @@ class TrackingQP:
 
     def _linear_cost(self, x_bar, a_bar, a_prev) -> np.ndarray:
         w, n_u = self.weights, self.n_u
+        s = self.stage_scale[:, None]
         q = np.zeros(self.n_z)
         c = self.output * self.sx
-        q[self.ix] = 2 * w.vibration * (x_bar @ self.output)[:, None] * c[None, :]
+        q[self.ix] = 2 * w.vibration * s * (x_bar @ self.output)[:, None] * c[None, :]
         if self.tracking:
             g = self.sx[self.speed_row] / self.omega_ref
             err = (x_bar[:, self.speed_row] - self.omega_ref) / self.omega_ref
-            q[self.ix[:, self.speed_row]] += 2 * self.tracking_weight * err * g
+            q[self.ix[:, self.speed_row]] += 2 * self.tracking_weight * s[:, 0] * err * g
         e, r = 2 * w.effort / n_u, 2 * w.rate / (4 * n_u)
-        diff = np.diff(np.vstack([a_prev[None, :], a_bar]), axis=0)      # a_bar_j - a_bar_{j-1}
-        qa = e * a_bar + r * diff
+        diff = s * np.diff(np.vstack([a_prev[None, :], a_bar]), axis=0)      # s_j (a_bar_j - a_bar_{j-1})
+        qa = e * s * a_bar + r * diff
         qa[:-1] -= r * diff[1:]
         q[self.iu] = qa
         return q

@@ -46,6 +46,7 @@ class EnvInfo:
     action_low: np.ndarray
     action_high: np.ndarray
     config: dict
+    episode_steps: int | None = None   # the time limit (gym.make's max_episode_steps), None for none
 
     @property
     def prescribed(self) -> bool:
@@ -87,7 +88,7 @@ def _info_from(env, env_id: str | None) -> EnvInfo:
     return EnvInfo(env_id=env_id, layout=u.layout, params=u.params, dt=float(u.dt),
                    action_low=np.asarray(space.low, dtype=np.float64).reshape(-1),
                    action_high=np.asarray(space.high, dtype=np.float64).reshape(-1),
-                   config=dict(u.config))
+                   config=dict(u.config), episode_steps=getattr(getattr(env, "spec", None), "max_episode_steps", None))
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from ._mpc_qp import QPSolution, StageWeights, TrackingQP
 from .base import Controller, describe_env, holding_torque
 from .linear_model import constant_speed_steps, full_scales, linearize_full_steps, output_row
 
-OPTIONS = ("horizon", "weights", "nominal_params", "start_iterations")
+OPTIONS = ("horizon", "weights", "nominal_params", "start_iterations", "episode_end")
 EXTRA_HINT = 'pip install -e ".[mpc]"'
 
 
@@ -89,6 +89,10 @@ class MPC(Controller):
         self.horizon = _horizon(options.get("horizon"), info)
         self.weights = _weights(options.get("weights"), info.config["reward_weights"])
         self.start_iterations = _positive_int("start_iterations", options.get("start_iterations", 5))
+        end = options.get("episode_end", True)
+        if not isinstance(end, bool):
+            raise ValueError(f"episode_end must be True or False, got {end!r}")
+        self.episode_steps = info.episode_steps if end else None
         self.n_sub = max(substeps_for(info.config, info.params), substeps_for(info.config, self.nominal_params))
         p = self.nominal_params
         if info.prescribed and p.axial_load:
@@ -191,10 +195,11 @@ class MPC(Controller):
         a_plan = row[self._sl_a].reshape(T, nu)
         y_prev = row[self._sl_y]
         first = row[self._ix["steps"]] == 0
+        charged = None if self.episode_steps is None else self.episode_steps - int(row[self._ix["steps"]])
         if self.env_info.prescribed:
-            sol, x_new, a_new = self._ltv(b, x, row, x_plan, a_plan, y_prev, first)
+            sol, x_new, a_new = self._ltv(b, x, row, x_plan, a_plan, y_prev, first, charged)
         else:
-            sol, x_new, a_new = self._rti(b, x, x_plan, a_plan, y_prev, first)
+            sol, x_new, a_new = self._rti(b, x, x_plan, a_plan, y_prev, first, charged)
         if sol.ok:
             y_new = sol.y
         else:
@@ -224,7 +229,7 @@ class MPC(Controller):
         return x_plan, a_plan
 
     # ----- constant speed: linear time-varying MPC ---------------------------------------------
-    def _ltv(self, b, x, row, x_plan, a_plan, y_prev, first):
+    def _ltv(self, b, x, row, x_plan, a_plan, y_prev, first, charged):
         k = int(row[self._ix["steps"]])
         steps = self._steps_for(b, float(row[self._ix["theta0"]]), float(x["theta_dot"][b]), k)
         win = slice(k, k + self.horizon)
@@ -236,11 +241,11 @@ class MPC(Controller):
             z0 = np.concatenate([(_shift(x_plan) / self._sx).ravel(), _shift(a_plan).ravel()])
             y0 = _shift_duals(y_prev, qp)
         sol = qp.solve(steps.A[win], steps.B[win][:, :, None], steps.c[win], x0, zeros_x, zeros_a,
-                       x["prev_action"][b], self._bound, z0=z0, y0=y0)
+                       x["prev_action"][b], self._bound, z0=z0, y0=y0, charged=charged)
         return sol, sol.dx, sol.da
 
     # ----- free crank: real-time-iteration SQP ---------------------------------------------------
-    def _rti(self, b, x, x_plan, a_plan, y_prev, first):
+    def _rti(self, b, x, x_plan, a_plan, y_prev, first, charged):
         y_meas = np.concatenate([[x["theta"][b]], x["q"][b], [x["theta_dot"][b]], x["q_dot"][b]])
         omega_ref = float(x["omega_ref"][b])
         qp = self._qp(b)
@@ -257,7 +262,7 @@ class MPC(Controller):
                                             a_bar[:, 1] * self._limits[1], self.env_info.dt, self.n_sub)
             x_bar = np.vstack([x_bar[:-1], f[-1:]])                     # the last state: the model's step
             sol = qp.solve(A, Bm, f - x_bar, np.zeros(self.n_x), x_bar, a_bar, x["prev_action"][b], self._bound,
-                           omega_ref=omega_ref, z0=np.zeros(qp.n_z), y0=y0)
+                           omega_ref=omega_ref, z0=np.zeros(qp.n_z), y0=y0, charged=charged)
             if not sol.ok:
                 break
             x_bar, a_bar = x_bar + sol.dx, a_bar + sol.da

@@ -131,18 +131,57 @@ def _polish(H: np.ndarray, r: np.ndarray, v: np.ndarray, max_rounds: int = 50) -
     return None
 
 
+#: What an oracle minimizes: "rms", the sum of w(l/2)^2 after each step (the floor of the RMS
+#: deflection), or "return", the task's per-step cost (vibration, effort and rate with the env's
+#: ``reward_weights``: the best return).
+OBJECTIVES = ("rms", "return")
+
+
+@dataclass(frozen=True)
+class StepCost:
+    """The constant-speed task's per-step cost ``w_v (w / w_scale)^2 + w_e a^2 + w_r ((a - a_prev) / 2)^2``
+    (:mod:`slidercrank_env.envs.tasks`): its weights, ``w_scale`` [m] and the action before
+    the first step, ``prev_action`` (action units)."""
+
+    vibration: float
+    effort: float
+    rate: float
+    w_scale: float
+    prev_action: float = 0.0
+
+    @classmethod
+    def of_env(cls, env) -> StepCost:
+        """The cost of the env's task: its ``reward_weights``; every episode starts from a zero
+        previous action (the env's reset clears it)."""
+        from slidercrank_env.envs.config import W_SCALE_PER_LENGTH
+
+        u = env.unwrapped
+        weights = u.config["reward_weights"]
+        return cls(vibration=weights["vibration"], effort=weights["effort"], rate=weights["rate"],
+                   w_scale=W_SCALE_PER_LENGTH * u.params.l)
+
+    def episode_return(self, w: np.ndarray, actions: np.ndarray) -> float:
+        """The return of an episode with deflections ``w`` [m] after the steps and ``actions``."""
+        before = np.concatenate([[self.prev_action], actions[:-1]])
+        cost = (self.vibration * (w / self.w_scale) ** 2 + self.effort * actions**2
+                + self.rate * (0.5 * (actions - before)) ** 2)
+        return -float(np.sum(cost))
+
+
 @dataclass(frozen=True)
 class EpisodePlan:
     """The optimal episode: ``actions[k]`` (env units) is what the policy sends at step k,
     ``voltages[k]`` [V] what acts over step k (the action of step k - delay), ``w`` [m] the
     predicted deflection after each step, ``open_loop_w`` the same at zero voltage,
-    ``seconds`` the planning time."""
+    ``predicted_return`` the episode's return under the task's cost (NaN where no cost was
+    given), ``seconds`` the planning time."""
 
     actions: np.ndarray
     voltages: np.ndarray
     w: np.ndarray
     open_loop_w: np.ndarray
     seconds: float
+    predicted_return: float = math.nan
 
     @property
     def rms_w_mm(self) -> float:
@@ -150,23 +189,64 @@ class EpisodePlan:
 
 
 def plan_episode(steps: AffineSteps, x0: np.ndarray, voltage_limit: float, bound: float,
-                 delay: int = 0) -> EpisodePlan:
+                 delay: int = 0, cost: StepCost | None = None, objective: str = "rms") -> EpisodePlan:
     """The optimal plan over ``steps`` from x_0: actions in [-bound, bound], one unit =
-    ``voltage_limit`` volts, acting ``delay`` steps late (the first ``delay`` voltages are 0)."""
+    ``voltage_limit`` volts, acting ``delay`` steps late (the first ``delay`` voltages are 0).
+
+    ``objective`` "rms" minimizes the sum of w^2; "return" minimizes the task's ``cost``
+    summed over the steps (:class:`StepCost`), the actions of the last ``delay`` steps, which
+    act after the episode, included: one bounded least-squares problem in the stacked
+    residuals (sqrt(w_v) w / w_scale, sqrt(w_e) a, sqrt(w_r) (a_k - a_(k-1)) / 2)."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if objective == "return" and cost is None:
+        raise ValueError("cost: the return objective needs the task's StepCost")
     t0 = time.perf_counter()
     T = steps.n_steps
     cp = steps.condensed()
     free = cp.G @ np.asarray(x0, dtype=np.float64) + cp.g
-    w_scale = max(float(np.max(np.abs(free))), 1e-30)
     d = min(int(delay), T)
-    H = cp.H[:, d:] * (voltage_limit / w_scale)
-    a = box_least_squares(H, free / w_scale, float(bound))
+    if objective == "rms":
+        w_scale = max(float(np.max(np.abs(free))), 1e-30)
+        a = box_least_squares(cp.H[:, d:] * (voltage_limit / w_scale), free / w_scale, float(bound))
+        actions = np.concatenate([a, np.zeros(d)])
+    else:
+        matrix, offset = _return_residuals(cp.H, free, d, voltage_limit, cost)
+        actions = box_least_squares(matrix, offset, float(bound))
+        if actions.shape[0] < T:
+            actions = np.concatenate([actions, np.zeros(T - actions.shape[0])])
     voltages = np.zeros(T)
-    voltages[d:] = a * voltage_limit
-    actions = np.zeros(T)
-    actions[:T - d] = a
+    voltages[d:] = actions[:T - d] * voltage_limit
     w = free + cp.H[:, d:] @ voltages[d:]
-    return EpisodePlan(actions=actions, voltages=voltages, w=w, open_loop_w=free, seconds=time.perf_counter() - t0)
+    predicted = cost.episode_return(w, actions) if cost is not None else math.nan
+    return EpisodePlan(actions=actions, voltages=voltages, w=w, open_loop_w=free, seconds=time.perf_counter() - t0,
+                       predicted_return=predicted)
+
+
+def _return_residuals(H: np.ndarray, free: np.ndarray, delay: int, voltage_limit: float,
+                      cost: StepCost) -> tuple[np.ndarray, np.ndarray]:
+    """(M, c) with ``||M a + c||^2`` the episode's cost of the actions ``a``: all T of them
+    where effort or rate is charged, else the T - delay that move the rod."""
+    T = H.shape[0]
+    acting = T - delay
+    n = T if (cost.effort > 0 or cost.rate > 0) else acting
+    blocks, offsets = [], []
+    k_v = math.sqrt(cost.vibration) / cost.w_scale
+    vib = np.zeros((T, n))
+    vib[:, :acting] = H[:, delay:] * (voltage_limit * k_v)
+    blocks.append(vib)
+    offsets.append(free * k_v)
+    if cost.effort > 0:
+        blocks.append(math.sqrt(cost.effort) * np.eye(n))
+        offsets.append(np.zeros(n))
+    if cost.rate > 0:
+        k_r = 0.5 * math.sqrt(cost.rate)
+        diff = k_r * (np.eye(n) - np.eye(n, k=-1))
+        start = np.zeros(n)
+        start[0] = -k_r * cost.prev_action
+        blocks.append(diff)
+        offsets.append(start)
+    return np.vstack(blocks), np.concatenate(offsets)
 
 
 def check_convex(env_id: str, config: Mapping[str, Any]) -> None:
@@ -214,10 +294,16 @@ class Optimum:
 
     name = "optimum"
     supports = (True,)
+    objective = "rms"
 
     def __init__(self, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any):
-        if options:
-            raise TypeError(unexpected_keywords_message("Optimum", sorted(options), []))
+        unknown = sorted(set(options) - {"objective"})
+        if unknown:
+            raise TypeError(unexpected_keywords_message(type(self).__name__, unknown, ["objective"]))
+        objective = options.get("objective", self.objective)
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+        self.objective = objective
         self.env_info = info = describe_env(env, env_kwargs)
         check_convex(CONSTANT_SPEED if info.prescribed else "SliderCrank-v0", info.config)
         self.bound = float(info.action_high[-1])
@@ -272,11 +358,33 @@ class Optimum:
         steps, x0 = episode_steps(env)
         p = u.episode_params
         self.plan = plan_episode(steps, x0, p.voltage_limit, action_bound(u.config["ideal_actuators"]),
-                                 u.config["action_delay"])
+                                 u.config["action_delay"], StepCost.of_env(env), self.objective)
         self.plan_seconds.append(time.perf_counter() - t0)
 
     def __repr__(self) -> str:
-        return f"Optimum(env={self.env_info.env_id!r})"
+        return f"{type(self).__name__}(env={self.env_info.env_id!r}, objective={self.objective!r})"
+
+
+class BestReturn(Optimum):
+    """Oracle: the episode's best return, :class:`Optimum` with ``objective="return"``.
+
+    It minimizes the task's own per-step cost (:class:`StepCost`: vibration, effort and
+    rate with the env's ``reward_weights``) over the episode's actions within the action
+    box, so its return is the highest any policy can reach on the episode: the yardstick of
+    the return gap. With ideal actuators the box is wide but effort still costs, so the best
+    return stays finite and it applies there too."""
+
+    name = "best-return"
+    objective = "return"
+
+    @classmethod
+    def applies(cls, env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> bool:
+        """Whether the problem is the convex one on this task (constant speed, no axial load)."""
+        try:
+            check_convex(env_id, env_config(env_id, **dict(env_kwargs or {})))
+        except ValueError:
+            return False
+        return True
 
 
 # ----- the periodic steady state -------------------------------------------------------------------

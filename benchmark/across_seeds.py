@@ -28,7 +28,7 @@ from slidercrank_env.envs.config import task_id
 from . import stats
 
 #: The metrics summarized over seeds (lower is better for all but the return).
-SEED_METRICS = ("rms_w_mm", "gap_pct", "speed_err_pct", "return", "failed")
+SEED_METRICS = ("return", "return_gap_pct", "rms_w_mm", "rms_gap_pct", "speed_err_pct", "failed")
 
 
 @dataclass
@@ -66,7 +66,7 @@ def evaluate_seeds(jobs: Sequence[tuple[str, E.Evaluation]], episode_seeds: list
 
 
 def add_gaps(groups: Sequence[SeedGroup], floors: Sequence[E.Evaluation]) -> None:
-    """The optimality gap of every seed's episodes against the optimum rows that share them."""
+    """The gaps of every seed's episodes against the yardstick rows that share them."""
     for group in groups:
         E.add_optimality_gaps(list(group.evaluations) + list(floors))
 
@@ -86,8 +86,16 @@ def rows(groups: Sequence[SeedGroup], baselines: Sequence[E.Evaluation], reps: i
             row[metric] = est.point
             row[f"{metric}_lo"] = est.lo
             row[f"{metric}_hi"] = est.hi
+        row["worst_seed_return_gap_pct"] = worst_seed_gap(evaluations)
         out.append(row)
     return out
+
+
+def worst_seed_gap(evaluations: Sequence[E.Evaluation]) -> float:
+    """The largest mean return gap of one training seed over its episodes (NaN without a yardstick)."""
+    means = [E.aggregate([m["return_gap_pct"] for m in ev.metrics])["mean"] for ev in evaluations]
+    finite = [x for x in means if x == x]
+    return max(finite) if finite else float("nan")
 
 
 def _cell(row: dict, metric: str) -> str:
@@ -101,18 +109,23 @@ def _cell(row: dict, metric: str) -> str:
 
 
 def markdown(rows_: Sequence[dict]) -> str:
-    """One markdown table per task, sorted by IQM RMS deflection."""
-    heads = {"rms_w_mm": "RMS w(l/2) [mm]", "gap_pct": "gap to optimum [%]", "speed_err_pct": "speed error [%]",
-             "return": "return", "failed": "failed"}
+    """One markdown table per task, best IQM return first."""
+    heads = {"rms_w_mm": "RMS w(l/2) [mm]", "return_gap_pct": "return gap [%]", "rms_gap_pct": "RMS gap [%]",
+             "speed_err_pct": "speed error [%]", "return": "return", "failed": "failed"}
     blocks = []
     for env in dict.fromkeys(r["env"] for r in rows_):
-        chosen = sorted((r for r in rows_ if r["env"] == env), key=lambda r: r["rms_w_mm"])
+        chosen = sorted((r for r in rows_ if r["env"] == env), key=lambda r: -r["return"])
         metrics = [m for m in SEED_METRICS if any(m in r and r[m] == r[m] for r in chosen)]
-        head = ["policy", "seeds", "median seed"] + [heads[m] for m in metrics]
+        worst = any(r["seeds"] > 1 and r["worst_seed_return_gap_pct"] == r["worst_seed_return_gap_pct"] for r in chosen)
+        head = ["policy", "seeds", "median seed"] + [heads[m] for m in metrics] + (["worst seed's return gap [%]"]
+                                                                                 if worst else [])
         lines = [f"**{env}** (IQM over seeds x episodes, 95 % stratified-bootstrap CI)", "",
                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for r in chosen:
             cells = [r["policy"], str(r["seeds"]), r["median_seed"] or "-"] + [_cell(r, m) for m in metrics]
+            if worst:
+                value = r["worst_seed_return_gap_pct"]
+                cells.append(f"{value:.2f}" if r["seeds"] > 1 and value == value else "-")
             lines.append("| " + " | ".join(cells) + " |")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
@@ -124,7 +137,8 @@ def profiles(groups: Sequence[SeedGroup], baselines: Sequence[E.Evaluation], out
     for env in dict.fromkeys(task_id(g.env_id) for g in groups):
         matrices = {g.name: stats.score_matrix(g.evaluations, "rms_w_mm") for g in groups if task_id(g.env_id) == env}
         matrices.update({ev.name: stats.score_matrix([ev], "rms_w_mm") for ev in baselines
-                         if task_id(ev.env_id) == env and not ev.ideal and ev.name in ("optimum", "mpc", "pi-dvf",
+                         if task_id(ev.env_id) == env and not ev.ideal and ev.name in ("optimum", "best-return",
+                                                                                       "reference", "mpc", "pi-dvf",
                                                                                        "fl", "open-loop")})
         taus = stats.tau_grid(list(matrices.values()))
         curves = {name: stats.performance_profile(m, taus, higher_is_better=False) for name, m in matrices.items()}

@@ -2,19 +2,20 @@
 
 Policies are specs as for ``slidercrank evaluate`` (baseline names or trained agents,
 ``PATH.zip``, a run folder or a folder of seed runs, whose median seed stands for it).
-Default: every baseline applicable to each env (the
-``mpc`` controller and, on the constant-speed task with the real limits, the ``optimum``
-oracle included), plus every agent shipped under ``agents/trained/*/`` (each evaluated
-only on the env id and actuator setting recorded in its ``meta.json``, on the table's task:
+Default: every baseline applicable to each env (the ``mpc`` controller and the yardstick
+oracles included: ``best-return`` and, with the real limits, ``optimum`` at constant
+speed, ``reference`` on the free crank), plus every agent shipped under
+``agents/trained/*/`` (each evaluated only on the env id and actuator setting recorded in its ``meta.json``, on the table's task:
 of its training config it keeps only what shapes its observation). Each env is run
 with the real actuator limits, the paper's ideal actuators, or both (``--actuators``).
 
-The ``optimum`` is the floor row of its table: every row that ran the same episodes gets
-the optimality gap ``gap_pct`` (% above the optimum's RMS w(l/2), per episode, then
-averaged); an agent evaluated on its own training config (a speed range, randomization,
-noise, delay) gets its gap from the optimum run on those episodes too. Every row gets
-the decision cost ``decision_us`` (mean wall time of a ``predict`` call). Rows are sorted
-by RMS deflection within each table. A baseline whose optional solver is missing (``mpc``
+The yardsticks are the floor rows of their tables: every row that ran the same episodes
+gets the return gap ``return_gap_pct`` (% below the best return, or the reference's on the
+free crank, per episode, then averaged) and the RMS gap ``rms_gap_pct`` (% above the
+``optimum``'s RMS w(l/2)); a row whose episodes no yardstick row shares gets its gaps
+from the yardsticks run on its episodes (:func:`benchmark.evaluate.hidden_floors`). Every
+row gets the decision cost ``decision_us`` (mean wall time of a ``predict`` call). Rows
+are sorted by return within each table. A baseline whose optional solver is missing (``mpc``
 without OSQP) is left out with a notice.
 
 Writes under ``--out``: ``comparison.md`` (command + markdown table), ``comparison.csv``
@@ -37,7 +38,7 @@ from pathlib import Path
 
 from agents.policy import shipped_agents
 
-from .evaluate import ENV_IDS, _json_arg, add_protocol_args, is_agent_spec, load_policy, short_id
+from .evaluate import ENV_IDS, _json_arg, add_protocol_args, hidden_floors, is_agent_spec, load_policy, short_id
 
 
 def _agent_meta(spec: str) -> dict:
@@ -137,54 +138,35 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_seed_statistics(agent_jobs, evaluations, floors, seeds, out: Path, progress: bool) -> None:
+    from slidercrank_env import evaluation as E
+
     from . import across_seeds
 
     groups = across_seeds.evaluate_seeds(agent_jobs, seeds, progress)
     if not groups:
         return
-    across_seeds.add_gaps(groups, [ev for ev in evaluations + floors if ev.name == "optimum"])
+    yardsticks = {name for names, _metric, _better in E.GAPS.values() for name in names}
+    across_seeds.add_gaps(groups, [ev for ev in evaluations + floors if ev.name in yardsticks])
     agent_names = {Path(spec).name for spec, _ev in agent_jobs}
     text = across_seeds.write(groups, [ev for ev in evaluations if ev.name not in agent_names], out)
     print(f"\nacross seeds (IQM [95 % CI]):\n\n{text}\n\nwrote {out}/seeds.md seeds.csv seeds.json "
           f"performance_profile_*.png")
 
 
-def hidden_floors(evaluations: list, seeds: list[int], progress: bool) -> list:
-    """The optimum on the episodes of every evaluation that no optimum row shares (an agent
-    run on its own training config: a speed range, randomization, noise, delay), where the
-    optimum applies: used for the gap only, not shown as rows."""
-    import baselines
-    from slidercrank_env import evaluation as E
-
-    from .evaluate import GYM_MAKE_KWARGS
-
-    floors = [ev for ev in evaluations if ev.name == "optimum"]
-    extra: list = []
-    for ev in evaluations:
-        if any(E.same_episodes(ev, f) for f in floors + extra):
-            continue
-        task = {k: v for k, v in ev.env_kwargs.items() if k not in GYM_MAKE_KWARGS}
-        if not baselines.Optimum.applies(ev.env_id, task):
-            continue
-        extra.append(E.evaluate(baselines.make("optimum", ev.env_id, ev.env_kwargs), ev.env_id, ev.env_kwargs,
-                                seeds=seeds, name="optimum", progress=progress))
-    return extra
-
-
 def by_table(evaluations: list) -> list:
-    """The evaluations grouped by (env, actuators) in their first-seen order, sorted by mean
-    RMS w(l/2) within each group (NaN last)."""
+    """The evaluations grouped by (env, actuators) in their first-seen order, best mean
+    return first within each group (NaN last)."""
     import math
 
     groups: dict[tuple[str, bool], list] = {}
     for ev in evaluations:
         groups.setdefault((short_id(ev.env_id), ev.ideal), []).append(ev)
 
-    def rms(ev):
-        value = ev.summary()["rms_w_mm"]["mean"]
-        return value if math.isfinite(value) else math.inf
+    def shortfall(ev):
+        value = ev.summary()["return"]["mean"]
+        return -value if math.isfinite(value) else math.inf
 
-    return [ev for evs in groups.values() for ev in sorted(evs, key=rms)]
+    return [ev for evs in groups.values() for ev in sorted(evs, key=shortfall)]
 
 
 def _write(evaluations, out: Path, seeds: list[int]) -> None:

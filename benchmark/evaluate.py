@@ -36,8 +36,30 @@ def is_agent_spec(spec: str) -> bool:
 
 
 def default_env(spec: str) -> str:
-    """The task a baseline was designed for (SMC and the optimum: constant speed), else SliderCrank-v0."""
-    return "SliderCrankConstantSpeed-v0" if spec.startswith("smc") or spec == "optimum" else "SliderCrank-v0"
+    """The task a baseline was designed for (SMC and the exact oracles: constant speed), else SliderCrank-v0."""
+    constant_speed = spec.startswith("smc") or spec in ("optimum", "best-return")
+    return "SliderCrankConstantSpeed-v0" if constant_speed else "SliderCrank-v0"
+
+
+#: The options that describe the distribution of episodes, in groups that set one thing: a
+#: group the user gives replaces the agent's saved options of that group.
+EPISODE_GROUPS = (("omega_ref", "omega_ref_range"), ("randomize",), ("obs_noise",), ("action_delay",))
+
+
+def episode_kwargs(saved: dict, given: dict) -> dict:
+    """An agent's saved env kwargs updated by the user's: for the :data:`EPISODE_GROUPS`
+    that ``given`` names, the saved keys of the group are dropped first (a speed asked for
+    replaces a saved speed range).
+
+    >>> episode_kwargs({"omega_ref_range": [0.1, 0.45], "obs_noise": 0.01}, {"omega_ref": 0.25})
+    {'obs_noise': 0.01, 'omega_ref': 0.25}
+    """
+    out = dict(saved)
+    for group in EPISODE_GROUPS:
+        if any(key in given for key in group):
+            for key in group:
+                out.pop(key, None)
+    return {**out, **given}
 
 
 def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = None,
@@ -47,8 +69,8 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
     Baseline names go to :func:`baselines.make` (``options`` to its constructor); an agent
     (``PATH.zip`` or its folder) is loaded with :func:`agents.policy.load_agent`, which
     normalizes observations with the saved VecNormalize statistics; its env id and kwargs
-    come from its ``meta.json`` unless given (``env_kwargs`` update them; with
-    ``own_kwargs=False`` they replace them)."""
+    come from its ``meta.json`` unless given (``env_kwargs`` update them,
+    :func:`episode_kwargs`; with ``own_kwargs=False`` they replace them)."""
     if is_agent_spec(spec):
         from agents.policy import find_model_dir, load_agent
 
@@ -58,7 +80,7 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
         if not (folder / "model.zip").is_file() or not (folder / "meta.json").is_file():
             raise ValueError(f"policy: {spec} needs model.zip and meta.json (env_id, algo, env_kwargs) in {folder}")
         agent = load_agent(spec)
-        kwargs = {**(agent.env_kwargs if own_kwargs else {}), **dict(env_kwargs or {})}
+        kwargs = episode_kwargs(agent.env_kwargs if own_kwargs else {}, dict(env_kwargs or {}))
         return agent, agent.name, short_id(env_id or agent.env_id), kwargs
     import baselines
 
@@ -93,8 +115,9 @@ def add_protocol_args(parser: argparse.ArgumentParser) -> None:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True,
-                        help="fl | smc-sign | smc-eq | smc-bl | pi-dvf | open-loop | mpc | optimum | "
-                             "PATH.zip (trained agent)")
+                        help="a baseline (fl | smc-sign | smc-eq | smc-bl | pi-dvf | open-loop | mpc) or oracle "
+                             "(optimum | best-return | reference), or a trained agent (PATH.zip, its run folder "
+                             "or a folder of seed runs)")
     parser.add_argument("--env", default=None, metavar="ID",
                         help="env id (default: the constant-speed task for smc-*, SliderCrank-v0 otherwise, "
                              "the agent's own env for a .zip)")
@@ -105,8 +128,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default results/evaluate/POLICY_ENV_ACTUATORS)")
     parser.add_argument("--no-gap", action="store_true",
-                        help="skip the optimality gap (by default, where the optimum applies, it is run on the "
-                             "same seeds too and gap_pct filled in)")
+                        help="skip the gaps (by default the yardsticks that apply, best-return and optimum at "
+                             "constant speed, reference on SliderCrank-v0, run on the same episodes and "
+                             "return_gap_pct and rms_gap_pct are filled in)")
     add_protocol_args(parser)
 
 
@@ -124,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = E.default_seeds(args.episodes, args.seed_start)
     ev = E.evaluate(policy, env_id, env_kwargs, seeds=seeds, name=name, progress=not args.no_progress)
     if not args.no_gap:
-        _add_gap(ev, env_id, env_kwargs, seeds, not args.no_progress)
+        E.add_optimality_gaps([ev, *hidden_floors([ev], seeds, not args.no_progress)])
     act = "ideal" if ev.ideal else "real"
     out = args.out or Path("results") / "evaluate" / f"{Path(name).stem}_{short_id(env_id)}_{act}"
     out.mkdir(parents=True, exist_ok=True)
@@ -143,19 +167,28 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_gap(ev, env_id: str, env_kwargs: dict, seeds: list[int], progress: bool) -> None:
-    """Fill in ev's optimality gap from the optimum on the same episodes, where it applies."""
+def hidden_floors(evaluations: list, seeds: list[int], progress: bool) -> list:
+    """The yardsticks (:data:`slidercrank_env.evaluation.GAPS`: ``best-return``, ``reference``,
+    ``optimum``) on the episodes of every evaluation that no row of theirs shares (an agent
+    run on its own training config, a speed range, a delay...), where they apply: used for
+    the gaps only, not shown as rows. Each set of episodes is solved once."""
     import baselines
     from slidercrank_env import evaluation as E
 
-    task_kwargs = {k: v for k, v in env_kwargs.items() if k not in GYM_MAKE_KWARGS}
-    if ev.name == "optimum" or "optimum" not in baselines.applicable(env_id, task_kwargs, oracles=True):
-        if ev.name == "optimum":
-            E.add_optimality_gaps([ev])
-        return
-    floor = E.evaluate(baselines.make("optimum", env_id, env_kwargs), env_id, env_kwargs, seeds=seeds,
-                       name="optimum", progress=progress)
-    E.add_optimality_gaps([ev, floor])
+    extra: list = []
+    names = dict.fromkeys(name for floor_names, _metric, _better in E.GAPS.values() for name in floor_names)
+    for name in names:
+        floors = [ev for ev in evaluations if ev.name == name]
+        for ev in evaluations:
+            if any(E.same_episodes(ev, f) for f in floors):
+                continue
+            task = {k: v for k, v in ev.env_kwargs.items() if k not in GYM_MAKE_KWARGS}
+            if not baselines.BASELINES[name][0].applies(ev.env_id, task):
+                continue
+            floors.append(E.evaluate(baselines.make(name, ev.env_id, ev.env_kwargs), ev.env_id, ev.env_kwargs,
+                                     seeds=seeds, name=name, progress=progress))
+            extra.append(floors[-1])
+    return extra
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,7 @@
 """Which policies a benchmark sweep runs, with which env kwargs, and how each is built.
 
 Shared by ``slidercrank frequency-response`` and ``slidercrank robustness``. A spec is a
-baseline name (``baselines.BASELINES``: ``mpc`` and ``optimum`` take part once they are
-registered there) or a trained agent: a run folder holding ``model.zip`` + ``meta.json``,
+baseline name (``baselines.BASELINES``) or a trained agent: a run folder holding ``model.zip`` + ``meta.json``,
 or a folder of seed runs ``NAME/seed0 .. NAME/seedK`` (multi-seed training), of which the
 median seed is run (:func:`agent_run`, through :func:`agents.policy.shipped_run`).
 
@@ -22,15 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from baselines import ORACLES
 from slidercrank_env.envs.config import task_id
 
-from .evaluate import is_agent_spec
+from .evaluate import EPISODE_GROUPS, is_agent_spec
 
-#: Oracles: they read the true episode (state, drawn parameters) instead of planning on a
-#: nominal model; a sweep takes them only where it says so (``select(oracles=...)``).
-ORACLES = ("optimum",)
 #: gym.make kwargs that describe the distribution of episodes, not the task.
-DISTRIBUTION_KEYS = ("omega_ref", "omega_ref_range", "randomize", "obs_noise", "action_delay")
+DISTRIBUTION_KEYS = tuple(key for group in EPISODE_GROUPS for key in group)
 
 
 def task_kwargs(env_kwargs: dict | None) -> dict:
@@ -96,12 +93,11 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
     """The policies of a sweep and the notices about specs left out.
 
     ``specs=None``: every baseline applicable to ``env_id`` and every shipped agent
-    (``agents/trained``) trained on that task with the same task kwargs. Named baselines
-    that are not registered (``mpc``, ``optimum`` before they exist) are skipped with a
-    notice; an unknown name or an agent of another task raises ``ValueError``. The
-    :data:`ORACLES` run when named (``oracles="explicit"``), never (``"never"``: the
-    sweep shows them another way), and are left out of the default list. ``exclude``:
-    names (as shown) to leave out."""
+    (``agents/trained``) trained on that task with the same task kwargs. An unknown name
+    or an agent of another task raises ``ValueError``. The oracles (``baselines.ORACLES``:
+    they read the true episode) run when named (``oracles="explicit"``), never
+    (``"never"``: the sweep shows them another way), and are left out of the default
+    list. ``exclude``: names (as shown) to leave out."""
     import baselines
 
     common = task_kwargs(env_kwargs)
@@ -125,8 +121,6 @@ def select(specs: list[str] | None, env_id: str, env_kwargs: dict | None = None,
             entries.append(PolicyEntry(name=spec, spec=spec, kind="baseline", env_kwargs=common))
         elif spec in baselines.BASELINES:
             raise ValueError(f"policies: the baseline {spec!r} does not apply to {task_id(env_id)}")
-        elif spec in ("mpc", "optimum"):
-            notices.append(f"{spec}: not registered in baselines.BASELINES, skipped")
         else:
             raise ValueError(f"policies: unknown {spec!r}; baselines are {sorted(baselines.BASELINES)} "
                              f"or give an agent folder")

@@ -52,18 +52,24 @@ def markdown_table(evaluations: Sequence[Evaluation], metrics: Sequence[str] = t
 
 
 #: The columns of the per-task tables (names of :data:`~slidercrank_env.evaluation.METRICS`).
-HEADLINE_METRICS = ("rms_w_mm", "gap_pct", "peak_w_mm", "speed_err_pct", "saturation", "chattering", "return",
-                    "failed", "decision_us", "fallbacks")
+HEADLINE_METRICS = ("return", "return_gap_pct", "rms_w_mm", "rms_gap_pct", "peak_w_mm", "speed_err_pct", "saturation",
+                    "chattering", "failed", "decision_us", "fallbacks")
 
 #: Short column labels of the per-task tables.
-LABELS = {"rms_w_mm": "RMS w(l/2) [mm]", "gap_pct": "gap to optimum [%]", "peak_w_mm": "peak w(l/2) [mm]",
-          "speed_err_pct": "speed error [%]", "saturation": "saturated", "chattering": "chattering",
+LABELS = {"rms_w_mm": "RMS w(l/2) [mm]", "return_gap_pct": "return gap [%]", "rms_gap_pct": "RMS gap [%]",
+          "peak_w_mm": "peak w(l/2) [mm]", "speed_err_pct": "speed error [%]", "saturation": "saturated",
+          "chattering": "chattering",
           "return": "return", "failed": "failed", "decision_us": "decision cost [us]",
           "fallbacks": "solver fallbacks"}
 
-GAP_NOTE = ("Gap to optimum (gap_pct): % above the `optimum` oracle's RMS w(l/2) on the same episodes (the exact floor under the "
-            "real voltage limit, constant-speed task only; n/a where it does not apply); decision cost (decision_us): mean wall "
-            "time of one predict call (the oracle's includes its planning).")
+GAP_NOTE = ("Return gap (return_gap_pct): % below the best return on the same episodes, 100 (R* - R) / |R*|. At constant "
+            "speed R* is the `best-return` oracle's return, the exact maximum of the task's reward (vibration, effort and rate) "
+            "under the actuator limits; on SliderCrank-v0, which has no convex optimum, R* is the `reference`'s return (a "
+            "long-horizon MPC on the true model: a reference, not a proven optimum; a negative gap beats it). This is the "
+            "number that says how good a policy is at the task it is rewarded for. RMS gap (rms_gap_pct): % above the "
+            "`optimum` oracle's RMS w(l/2), the floor of the vibration alone whatever the voltage costs (constant speed, "
+            "real limits). n/a where a yardstick does not apply. Decision cost (decision_us): mean wall time of one "
+            "predict call (an oracle's includes its planning).")
 
 
 def headline_tables(evaluations: Sequence[Evaluation], metrics: Sequence[str] = HEADLINE_METRICS) -> str:

@@ -14,17 +14,28 @@ nominal rod's orbit. Every condition, the nominal one included, passes the same
 ``randomize`` keys (factor 1 where unperturbed), so all of them draw the same initial
 states from a seed. The controllers are built once per policy on the nominal task: the
 model-based ones plan with their nominal model (``nominal_params`` = the nominal plant),
-and none of them is told about the perturbation, the noise or the delay. The ``optimum``
-oracle, which plans on the true perturbed episode, runs only when named in ``--policies``
-(as the floor of each plant, not as a controller with a nominal model).
+and none of them is told about the perturbation, the noise or the delay. The oracles,
+which plan on the true perturbed episode, run as policies only when named in
+``--policies``; the floor of each plant is always run (below).
 
-Robustness score (:data:`SCORE_DEFINITION`): the fraction of the perturbed conditions (all
-but the nominal) on which the policy fails in no episode and its mean RMS w(l/2) is at
-most 1.1 times its mean RMS on the nominal plant.
+Regret (:data:`REGRET_DEFINITION`), the ranking: on every condition the yardstick is run
+with the TRUE plant (the ``best-return`` oracle at constant speed: the exact best return of
+each perturbed, delayed or noisy episode; the ``reference`` on the free crank: the
+long-horizon MPC planning on the true plant), while the controllers keep their nominal
+model; a policy's regret on a condition is its return gap to that floor (% below it, per
+episode, then averaged). The regret score is the mean regret over the conditions, the
+nominal one included; ``within 10 %`` is the fraction of conditions where the regret is at
+most 10 %.
+
+Stability score (:data:`SCORE_DEFINITION`, secondary): the fraction of the perturbed
+conditions on which the policy fails in no episode and its mean RMS w(l/2) is at most 1.1
+times its own RMS on the nominal plant. It compares a policy with itself, so a weak policy
+that stays weak scores high; the regret does not.
 
 Writes under ``--out`` (default ``results/robustness``): ``robustness.csv`` (one row per
-policy and condition), ``robustness.json``, ``robustness.md`` (summary and a table per
-policy) and ``robustness.png`` (heatmap of the RMS ratio to nominal, failures marked).
+policy and condition), ``robustness.json``, ``robustness.md`` (summary ranked by regret and
+a table per policy), ``robustness_regret.png`` (heatmap of the regret) and
+``robustness.png`` (heatmap of the RMS ratio to nominal, failures marked).
 
     slidercrank robustness
     slidercrank robustness --env SliderCrank-v0 --policies pi-dvf agents/trained/ppo_slidercrank
@@ -53,11 +64,18 @@ FACTORS = (0.7, 0.8, 0.9, 1.1, 1.2, 1.3)
 NOISE_LEVELS = (0.005, 0.01, 0.03)
 DELAYS = (1, 2)
 TOLERANCE = 0.10
-SCORE_DEFINITION = ("robustness score = fraction of the perturbed conditions (every condition but the nominal "
+REGRET_WITHIN = 10.0
+REGRET_DEFINITION = ("regret = % below the plant-aware best return on each condition (best-return oracle at constant "
+                     "speed, reference on SliderCrank-v0, both given the true plant), per episode, then averaged; "
+                     "regret score = mean regret over the conditions (lower is better), the ranking")
+SCORE_DEFINITION = ("stability score = fraction of the perturbed conditions (every condition but the nominal "
                     "plant) on which the policy fails in no episode and its mean RMS w(l/2) is at most "
                     f"{1 + TOLERANCE:.2f} x its mean RMS on the nominal plant")
 COLUMNS = ("policy", "kind", "env", "condition", "group", "factors", "obs_noise", "action_delay", "episodes",
-           "rms_w_mm", "rms_w_mm_ci95", "peak_w_mm", "speed_err_pct", "failure_rate", "rms_ratio", "ok")
+           "return", "floor_return", "regret_pct", "rms_w_mm", "rms_w_mm_ci95", "peak_w_mm", "speed_err_pct",
+           "failure_rate", "rms_ratio", "ok")
+#: The plant-aware floor of each task: an oracle given the true plant.
+FLOOR = {CONSTANT_SPEED: "best-return", "SliderCrank-v0": "reference"}
 _SHORT = {"free_strain_per_volt": "piezo", "c_theta": "c_theta", "EI": "EI", "m_s": "m_s", "zeta": "zeta"}
 
 
@@ -130,13 +148,41 @@ class PolicyResult:
 
     @property
     def score(self) -> float:
+        """The stability score (:data:`SCORE_DEFINITION`)."""
         perturbed = [r for r in self.rows if r["group"] != "nominal"]
         return float(np.mean([r["ok"] for r in perturbed])) if perturbed else math.nan
 
+    @property
+    def regret_score(self) -> float:
+        """Mean regret [%] over the conditions (:data:`REGRET_DEFINITION`)."""
+        regrets = [r["regret_pct"] for r in self.rows if math.isfinite(r["regret_pct"])]
+        return float(np.mean(regrets)) if regrets else math.nan
+
+    @property
+    def within(self) -> float:
+        """Fraction of the conditions with a regret of at most :data:`REGRET_WITHIN` %."""
+        return float(np.mean([r["regret_pct"] <= REGRET_WITHIN for r in self.rows]))
+
+
+def plant_floors(env_id: str, grid: list[Condition], base: dict, seeds: list[int], bar=None) -> dict:
+    """Condition name -> the evaluation of the task's :data:`FLOOR` oracle on that plant."""
+    import baselines
+    from slidercrank_env import evaluation as E
+
+    name = FLOOR[task_id(env_id)]
+    floors = {}
+    for cond in grid:
+        kwargs = cond.env_kwargs(base)
+        floors[cond.name] = E.evaluate(baselines.make(name, env_id, kwargs), env_id, kwargs, seeds=seeds, name=name)
+        if bar is not None:
+            bar.update(1)
+    return floors
+
 
 def evaluate_policy(entry: PolicyEntry, env_id: str, grid: list[Condition], omega_ref: float, seeds: list[int],
-                    bar=None) -> PolicyResult:
-    """One policy on every condition (the policy built once, on the nominal task)."""
+                    bar=None, floors: dict | None = None) -> PolicyResult:
+    """One policy on every condition (the policy built once, on the nominal task); with
+    ``floors`` (:func:`plant_floors`) each condition's regret."""
     from slidercrank_env import evaluation as E
 
     if not any(c.nominal for c in grid):
@@ -147,9 +193,14 @@ def evaluate_policy(entry: PolicyEntry, env_id: str, grid: list[Condition], omeg
     for cond in grid:
         ev = E.evaluate(policy, env_id, cond.env_kwargs(base), seeds=seeds, name=entry.name)
         s = ev.summary()
+        floor = (floors or {}).get(cond.name)
+        floor_returns = [m["return"] for m in floor.metrics] if floor is not None else [math.nan] * len(seeds)
+        regrets = [E.gap_pct(m["return"], best, True) for m, best in zip(ev.metrics, floor_returns)]
         rows.append({"policy": entry.name, "kind": entry.kind, "env": task_id(env_id), "condition": cond.name,
                      "group": cond.group, "factors": json.dumps(cond.factors, sort_keys=True),
                      "obs_noise": cond.obs_noise, "action_delay": cond.action_delay, "episodes": len(seeds),
+                     "return": s["return"]["mean"], "floor_return": float(np.mean(floor_returns)),
+                     "regret_pct": float(np.mean(regrets)),
                      "rms_w_mm": s["rms_w_mm"]["mean"], "rms_w_mm_ci95": s["rms_w_mm"]["ci95"],
                      "peak_w_mm": s["peak_w_mm"]["mean"], "speed_err_pct": s["speed_err_pct"]["mean"],
                      "failure_rate": s["failed"]["mean"]})
@@ -166,22 +217,24 @@ def evaluate_policy(entry: PolicyEntry, env_id: str, grid: list[Condition], omeg
 def write_outputs(results: list[PolicyResult], env_id: str, omega_ref: float, seeds: list[int], out: Path,
                   notices: list[str], command: str) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / f"robustness.{ext}" for ext in ("csv", "json", "md", "png")]
+    paths = [out / f"robustness.{ext}" for ext in ("csv", "json", "md", "png")] + [out / "robustness_regret.png"]
     rows = [r for res in results for r in res.rows]
     with open(paths[0], "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
         writer.writeheader()
         writer.writerows(rows)
     data = {"command": command, "env": task_id(env_id), "omega_ref": omega_ref, "seeds": seeds,
-            "score_definition": SCORE_DEFINITION, "notices": notices,
+            "regret_definition": REGRET_DEFINITION, "score_definition": SCORE_DEFINITION, "notices": notices,
             "plant_perturbation": "randomize {field: [f, f]}: plant = f x nominal; omega_ref in units of the "
                                   "nominal omega_1; controllers built on the nominal task",
             "policies": [{"name": res.entry.name, "kind": res.entry.kind, "spec": res.entry.spec,
-                          "note": res.entry.note, "nominal_rms_w_mm": res.nominal_rms, "score": res.score,
+                          "note": res.entry.note, "nominal_rms_w_mm": res.nominal_rms,
+                          "regret_score_pct": res.regret_score, "within_regret": res.within, "score": res.score,
                           "conditions": res.rows} for res in results]}
     paths[1].write_text(json.dumps(_finite(data), indent=2))
     paths[2].write_text(markdown(results, env_id, omega_ref, seeds, command))
     heatmap(results, paths[3], env_id)
+    regret_heatmap(results, paths[4], env_id)
     return paths
 
 
@@ -195,31 +248,36 @@ def _finite(obj):
     return obj
 
 
+def ranked(results: list[PolicyResult]) -> list[PolicyResult]:
+    """Lowest regret score first (NaN last)."""
+    return sorted(results, key=lambda res: res.regret_score if math.isfinite(res.regret_score) else math.inf)
+
+
 def summary_table(results: list[PolicyResult]) -> list[str]:
-    lines = ["| policy | nominal RMS [mm] | nominal failure rate | worst RMS ratio | conditions failed | "
-             "robustness score |", "|---|---|---|---|---|---|"]
-    for res in results:
-        ratios = [r["rms_ratio"] for r in res.rows if r["group"] != "nominal"]
-        failed = sum(r["failure_rate"] > 0 for r in res.rows if r["group"] != "nominal")
-        worst = max(ratios) if ratios else math.nan
-        nominal_failed = next(r["failure_rate"] for r in res.rows if r["group"] == "nominal")
-        lines.append(f"| {res.entry.name} | {res.nominal_rms:.2f} | {nominal_failed:.2f} | {worst:.2f} | "
-                     f"{failed}/{len(ratios)} | {res.score:.2f} |")
+    lines = [f"| policy | regret score [%] | within {REGRET_WITHIN:g} % | worst regret [%] | nominal regret [%] | "
+             "nominal RMS [mm] | conditions failed | stability score |", "|---|---|---|---|---|---|---|---|"]
+    for res in ranked(results):
+        perturbed = [r for r in res.rows if r["group"] != "nominal"]
+        failed = sum(r["failure_rate"] > 0 for r in perturbed)
+        worst = max(r["regret_pct"] for r in res.rows)
+        nominal_regret = next(r["regret_pct"] for r in res.rows if r["group"] == "nominal")
+        lines.append(f"| {res.entry.name} | {res.regret_score:.2f} | {res.within:.2f} | {worst:.2f} | "
+                     f"{nominal_regret:.2f} | {res.nominal_rms:.2f} | {failed}/{len(perturbed)} | {res.score:.2f} |")
     return lines
 
 
 def markdown(results: list[PolicyResult], env_id: str, omega_ref: float, seeds: list[int], command: str) -> str:
     head = [f"# Robustness on {task_id(env_id)} at Omega = {omega_ref:g} (nominal omega_1)", "",
             f"Command: `{command}`", "", f"{len(seeds)} episodes per condition (seeds {seeds[0]}..{seeds[-1]}).",
-            "", SCORE_DEFINITION + ".", "", *summary_table(results), ""]
-    for res in results:
-        head += [f"## {res.entry.name}", "", "| condition | RMS w(l/2) [mm] | RMS / nominal | failure rate | ok |",
-                 "|---|---|---|---|---|"]
+            "", REGRET_DEFINITION + ".", "", SCORE_DEFINITION + " (secondary).", "", *summary_table(results), ""]
+    for res in ranked(results):
+        head += [f"## {res.entry.name}", "", "| condition | return | floor return | regret [%] | RMS w(l/2) [mm] | "
+                 "RMS / nominal | failure rate | stable |", "|---|---|---|---|---|---|---|---|"]
         for r in res.rows:
             ci = r["rms_w_mm_ci95"]
             rms = f"{r['rms_w_mm']:.2f}" + (f" ± {ci:.2f}" if math.isfinite(ci) else "")
-            head.append(f"| {r['condition']} | {rms} | {r['rms_ratio']:.3f} | {r['failure_rate']:.2f} | "
-                        f"{'yes' if r['ok'] else 'no'} |")
+            head.append(f"| {r['condition']} | {r['return']:.2f} | {r['floor_return']:.2f} | {r['regret_pct']:.2f} | "
+                        f"{rms} | {r['rms_ratio']:.3f} | {r['failure_rate']:.2f} | {'yes' if r['ok'] else 'no'} |")
         head.append("")
     return "\n".join(head)
 
@@ -251,6 +309,36 @@ def heatmap(results: list[PolicyResult], path: Path, env_id: str) -> Path:
     bar.set_ticks(ticks, labels=[f"{t:g}" for t in ticks])
     bar.minorticks_off()
     ax.set_title(f"robustness on {task_id(env_id)}: x = failed episode, dot = outside +{TOLERANCE:.0%}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def regret_heatmap(results: list[PolicyResult], path: Path, env_id: str) -> Path:
+    """Regret [%] per policy (rows, best regret score first) and condition (columns), on a
+    log colour scale from 0.1 % to 1000 %; a cross marks a condition with a failed episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    order = ranked(results)
+    names = [r["condition"] for r in order[0].rows]
+    regret = np.array([[r["regret_pct"] for r in res.rows] for res in order], dtype=float)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.32 * len(names) + 3), 0.45 * len(order) + 2.6))
+    image = ax.imshow(np.clip(regret, 0.1, 1000.0), cmap="magma_r", norm=LogNorm(0.1, 1000.0), aspect="auto")
+    for i, res in enumerate(order):
+        for j, r in enumerate(res.rows):
+            if r["failure_rate"] > 0:
+                ax.plot(j, i, "x", color="c", ms=7, mew=1.5)
+    ax.set_xticks(range(len(names)), names, rotation=75, fontsize=7)
+    ax.set_yticks(range(len(order)), [f"{res.entry.name} (mean {res.regret_score:.1f} %)" for res in order],
+                  fontsize=8)
+    fig.colorbar(image, ax=ax, label="regret: % below the plant-aware best return", shrink=0.8)
+    ax.set_title(f"regret on {task_id(env_id)} (floor: {FLOOR[task_id(env_id)]} on the true plant; x = failed episode)",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -299,17 +387,20 @@ def run(args: argparse.Namespace) -> int:
     entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")),
                               oracles="explicit", exclude=args.exclude)
     results = []
-    with tqdm(total=len(entries) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
+    base = {**task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")), "omega_ref": float(args.omega_ref)}
+    with tqdm(total=(len(entries) + 1) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
               mininterval=1.0) as bar:
+        bar.set_postfix_str(f"floor: {FLOOR[env_id]}")
+        floors = plant_floors(env_id, grid, base, seeds, bar)
         for entry in entries:
             bar.set_postfix_str(entry.name)
-            results.append(evaluate_policy(entry, env_id, grid, args.omega_ref, seeds, bar))
+            results.append(evaluate_policy(entry, env_id, grid, args.omega_ref, seeds, bar, floors))
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     paths = write_outputs(results, env_id, args.omega_ref, seeds, args.out, notices, command)
     for notice in notices:
         print(f"notice: {notice}")
     print("\n".join(summary_table(results)))
-    print(f"\n{SCORE_DEFINITION}\nwrote {', '.join(str(p) for p in paths)}")
+    print(f"\n{REGRET_DEFINITION}\n{SCORE_DEFINITION}\nwrote {', '.join(str(p) for p in paths)}")
     return 0
 
 

@@ -50,9 +50,15 @@ Metrics per episode (:data:`METRICS`); ``w`` is the mid-span deflection w(l/2):
 * ``fallbacks``: decisions of the episode at which the policy's solver failed and it
   applied its fallback (a policy that reports them has ``fallback_count(state)``, as the
   ``mpc`` baseline does); 0 for the others.
-* ``gap_pct``: the optimality gap, 100 (rms_w / rms_w of the ``optimum`` on the same
-  episode - 1) [%]. It needs the optimum's evaluation of the same seeds:
-  :func:`add_optimality_gaps` fills it in; NaN until then (and where no optimum applies).
+* ``return_gap_pct``: the return gap, 100 (R* - R) / |R*| [%], R* the return of the
+  yardstick on the same episode: the ``best-return`` oracle at constant speed (the exact
+  best return under the limits), the ``reference`` on the free crank (the strongest plan
+  the project computes, not a proven optimum).
+* ``rms_gap_pct``: the RMS gap, 100 (rms_w / rms_w of the ``optimum`` oracle on the same
+  episode - 1) [%] (the floor of the RMS deflection alone, whatever the voltage costs).
+
+  Both need the yardstick's evaluation of the same seeds: :func:`add_optimality_gaps`
+  fills them in; NaN until then (and where no yardstick applies).
 
 Aggregates: mean and the half-width of the 95 % confidence interval of the mean from the
 t-distribution with n - 1 degrees of freedom (NaN for a single episode).
@@ -84,7 +90,15 @@ METRICS: dict[str, tuple[str, str]] = {
     "failed": ("1", "terminated early (failure/divergence)"),
     "decision_us": ("us", "mean wall time per decision (predict call)"),
     "fallbacks": ("1", "decisions where the solver failed (fallback plan)"),
-    "gap_pct": ("%", "RMS w above the optimum's, same episodes"),
+    "return_gap_pct": ("%", "return below the best return (reference on SliderCrank-v0), same episodes"),
+    "rms_gap_pct": ("%", "RMS w above the RMS optimum's, same episodes"),
+}
+
+#: The gaps and their yardsticks: metric -> (the names of the evaluations that set the floor,
+#: the metric compared, whether higher is better).
+GAPS: dict[str, tuple[tuple[str, ...], str, bool]] = {
+    "return_gap_pct": (("best-return", "reference"), "return", True),
+    "rms_gap_pct": (("optimum",), "rms_w_mm", False),
 }
 
 #: The config entries that decide an episode's dynamics: two evaluations whose configs agree on
@@ -339,7 +353,7 @@ def episode_metrics(tr: Trajectory, scale: MetricScale) -> dict[str, float]:
         "failed": float(tr.terminated),
         "decision_us": float(1e6 * np.mean(tr.decision_seconds)) if tr.decision_seconds.size else math.nan,
         "fallbacks": float(tr.fallbacks),
-        "gap_pct": math.nan,
+        **{gap: math.nan for gap in GAPS},
     }
 
 
@@ -353,18 +367,30 @@ def same_episodes(a: Evaluation, b: Evaluation) -> bool:
             and all(a.config.get(k) == b.config.get(k) for k in DYNAMICS_KEYS))
 
 
-def add_optimality_gaps(evaluations: Sequence[Evaluation], optimum_name: str = "optimum") -> None:
-    """Fill in ``gap_pct`` of every evaluation that ran the same episodes as an evaluation
-    named ``optimum_name`` (:func:`same_episodes`): per episode, 100 (rms / rms_optimum - 1).
-    The optimum's own rows get 0; the others keep NaN."""
-    floors = [ev for ev in evaluations if ev.name == optimum_name]
-    for ev in evaluations:
-        floor = next((f for f in floors if same_episodes(ev, f)), None)
-        if floor is None:
-            continue
-        for m, fm in zip(ev.metrics, floor.metrics):
-            best = fm["rms_w_mm"]
-            m["gap_pct"] = 100.0 * (m["rms_w_mm"] / best - 1.0) if best > 0 else math.nan
+def add_optimality_gaps(evaluations: Sequence[Evaluation]) -> None:
+    """Fill in the :data:`GAPS` of every evaluation that ran the same episodes as a
+    yardstick's evaluation (:func:`same_episodes`), per episode. The yardstick's own rows
+    get 0; the others keep NaN."""
+    for gap, (names, metric, higher_is_better) in GAPS.items():
+        floors = [ev for ev in evaluations if ev.name in names]
+        for ev in evaluations:
+            floor = next((f for f in floors if same_episodes(ev, f)), None)
+            if floor is None:
+                continue
+            for m, fm in zip(ev.metrics, floor.metrics):
+                m[gap] = gap_pct(m[metric], fm[metric], higher_is_better)
+
+
+def gap_pct(value: float, best: float, higher_is_better: bool) -> float:
+    """How far ``value`` falls short of ``best``, in % of |best| (NaN where best is 0).
+
+    >>> gap_pct(-66.0, -60.0, True), gap_pct(6.5, 5.0, False)
+    (10.0, 30.0)
+    """
+    if not (math.isfinite(best) and best != 0.0):
+        return math.nan
+    shortfall = best - value if higher_is_better else value - best
+    return 100.0 * shortfall / abs(best)
 
 
 def _jsonable(obj):

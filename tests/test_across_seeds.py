@@ -35,10 +35,10 @@ def test_a_group_row_is_the_iqm_of_its_seed_by_episode_matrix(evaluations):
     assert agent["rms_w_mm"] == pytest.approx(stats.iqm(matrix))
     assert agent["rms_w_mm_lo"] <= agent["rms_w_mm"] <= agent["rms_w_mm_hi"]
     assert agent["rms_w_mm_lo"] < agent["rms_w_mm_hi"]                 # three different "seeds"
-    assert agent["gap_pct"] > 0 and agent["median_seed"] == "seed1"
+    assert agent["rms_gap_pct"] > 0 and agent["median_seed"] == "seed1"
     floor = next(r for r in rows if r["policy"] == "optimum")
     assert floor["rms_w_mm_lo"] == floor["rms_w_mm"] == floor["rms_w_mm_hi"]   # no training seeds
-    assert floor["gap_pct"] == 0
+    assert floor["rms_gap_pct"] == 0
 
 
 def test_write_gives_the_tables_and_a_profile(evaluations, tmp_path):

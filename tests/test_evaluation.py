@@ -71,7 +71,7 @@ def test_rollouts_are_seeded_and_metrics_match_the_trajectory():
     for ta, tb in zip(a.trajectories, b.trajectories):
         np.testing.assert_array_equal(ta.w_mid, tb.w_mid)
     assert not np.array_equal(a.trajectories[0].w_mid, c.trajectories[0].w_mid)
-    untimed = [[{k: v for k, v in m.items() if k not in ("decision_us", "gap_pct")} for m in ev.metrics] for ev in (a, b)]
+    untimed = [[{k: v for k, v in m.items() if k not in ("decision_us", *E.GAPS)} for m in ev.metrics] for ev in (a, b)]
     assert untimed[0] == untimed[1]  # everything but the wall time (and the gap, NaN without an optimum)
     tr, m = a.trajectories[0], a.metrics[0]
     assert tr.length == 60 and tr.truncated and not tr.terminated
@@ -199,12 +199,35 @@ def test_cli_runs_a_saved_sb3_agent_beside_the_baselines(tmp_path):
                          "--episodes", "1", "--out", str(out), "--no-progress"]) == 0
     rows = list(csv.DictReader(open(out / "comparison.csv")))
     assert sorted((r["policy"], r["env"]) for r in rows) == [("open-loop", CS), ("ppo-cs", CS)]
-    gaps = {r["policy"]: float(r["gap_pct"]) for r in rows}  # no optimum row: hidden floors on each row's episodes
-    assert gaps["open-loop"] > 30.0 and np.isfinite(gaps["ppo-cs"])
+    for gap in ("rms_gap_pct", "return_gap_pct"):  # no yardstick row: hidden floors on each row's episodes
+        gaps = {r["policy"]: float(r[gap]) for r in rows}
+        assert gaps["open-loop"] > 30.0 and np.isfinite(gaps["ppo-cs"])
     assert all(float(r["decision_us"]) > 0 for r in rows)
     assert evaluate.main(["--policy", str(folder), "--episodes", "1", "--out", str(tmp_path / "ev"),
                           "--no-progress"]) == 0
     assert json.loads((tmp_path / "ev" / "evaluation.json").read_text())["evaluations"][0]["env_id"] == CS
+    # a speed asked for replaces the agent's saved distribution of speeds, and is recorded
+    meta = json.loads((folder / "meta.json").read_text())
+    (folder / "meta.json").write_text(json.dumps({**meta, "env_kwargs": {"max_episode_steps": 40,
+                                                                         "omega_ref_range": [0.1, 0.45]}}))
+    assert evaluate.main(["--policy", str(folder), "--episodes", "1", "--out", str(tmp_path / "ev2"), "--no-progress",
+                          "--env-kwargs", '{"omega_ref": 0.25}']) == 0
+    used = json.loads((tmp_path / "ev2" / "evaluation.json").read_text())["evaluations"][0]
+    assert used["env_kwargs"] == {"max_episode_steps": 40, "omega_ref": 0.25}
+    assert used["config"]["omega_ref"] == 0.25 and used["config"]["omega_ref_range"] is None
+
+
+def test_episode_options_given_replace_the_saved_ones_of_their_group():
+    from benchmark.evaluate import episode_kwargs
+
+    saved = {"omega_ref_range": [0.1, 0.45], "randomize": {"EI": [0.9, 1.1]}, "obs_noise": 0.01, "params": {"n_modes": 2}}
+    assert episode_kwargs(saved, {}) == saved
+    assert episode_kwargs(saved, {"omega_ref": 0.3}) == {"randomize": {"EI": [0.9, 1.1]}, "obs_noise": 0.01,
+                                                        "params": {"n_modes": 2}, "omega_ref": 0.3}
+    assert episode_kwargs({"omega_ref": 0.3}, {"omega_ref_range": [0.2, 0.3]}) == {"omega_ref_range": [0.2, 0.3]}
+    assert episode_kwargs(saved, {"randomize": None, "action_delay": 1})["randomize"] is None
+    with pytest.raises(ValueError, match="omega_ref=0.3 and omega_ref_range=.* conflict"):
+        gym.make(CS, omega_ref=0.3, omega_ref_range=[0.1, 0.45])
 
 
 def test_default_compare_plan_covers_every_applicable_baseline():
@@ -220,8 +243,10 @@ def test_default_compare_plan_covers_every_applicable_baseline():
     expected = [(n, e, ideal) for e in (V0, CS) for ideal in (False, True)
                 for n in baselines.applicable(e, {"ideal_actuators": ideal, "omega_ref": 0.35}, oracles=True)]
     assert sorted(baseline_jobs) == sorted(expected)
-    assert ("optimum", CS, False) in baseline_jobs  # the floor row: constant speed, real limits only
+    assert ("optimum", CS, False) in baseline_jobs  # the RMS floor row: constant speed, real limits only
     assert not any(s == "optimum" and (e == V0 or ideal) for s, e, ideal in baseline_jobs)
+    assert {("best-return", CS, False), ("best-return", CS, True), ("reference", V0, False)} <= set(baseline_jobs)
+    assert not any(s == "reference" and e == CS or s == "best-return" and e == V0 for s, e, _ideal in baseline_jobs)
 
 
 def test_imports_stay_light():
@@ -261,57 +286,64 @@ def test_bind_hook_and_decision_cost():
     assert ev.trajectories[0].action.dtype == np.float64 and ev.trajectories[0].voltage[0] == 250.0
     fast = E.evaluate(Constant([0.25]), CS, SHORT, seeds=[5])
     assert 0 < fast.metrics[0]["decision_us"] < 2000.0
-    assert set(ev.summary()) == set(E.METRICS) and {"decision_us", "gap_pct"} <= set(E.METRICS)
+    assert set(ev.summary()) == set(E.METRICS) and {"decision_us", *E.GAPS} <= set(E.METRICS)
 
 
 def test_optimality_gap_per_episode():
     floor = E.evaluate(Constant([0.0]), CS, SHORT, seeds=[1, 2], name="optimum")
+    best = E.evaluate(Constant([0.05]), CS, SHORT, seeds=[1, 2], name="best-return")
     other = E.evaluate(Constant([0.3]), CS, SHORT, seeds=[1, 2], name="push")
     elsewhere = E.evaluate(Constant([0.3]), CS, {**SHORT, "omega_ref": 0.3}, seeds=[1, 2], name="slow")
     shorter = E.evaluate(Constant([0.3]), CS, {"max_episode_steps": 30}, seeds=[1, 2], name="short")
-    assert all(math.isnan(m["gap_pct"]) for m in other.metrics)
-    E.add_optimality_gaps([floor, other, elsewhere, shorter])
-    for m, f in zip(other.metrics, floor.metrics):
-        assert m["gap_pct"] == pytest.approx(100 * (m["rms_w_mm"] / f["rms_w_mm"] - 1), rel=1e-12)
-    assert [m["gap_pct"] for m in floor.metrics] == [0.0, 0.0]
-    assert all(math.isnan(m["gap_pct"]) for m in elsewhere.metrics + shorter.metrics)  # other episodes
-    assert other.summary()["gap_pct"]["mean"] == pytest.approx(np.mean([m["gap_pct"] for m in other.metrics]))
+    assert all(math.isnan(m["rms_gap_pct"]) for m in other.metrics)
+    E.add_optimality_gaps([floor, best, other, elsewhere, shorter])
+    for m, f, b in zip(other.metrics, floor.metrics, best.metrics):
+        assert m["rms_gap_pct"] == pytest.approx(100 * (m["rms_w_mm"] / f["rms_w_mm"] - 1), rel=1e-12)
+        assert m["return_gap_pct"] == pytest.approx(100 * (b["return"] - m["return"]) / abs(b["return"]), rel=1e-12)
+        assert m["return_gap_pct"] > 0  # a constant 0.3 costs more effort than 0.05
+    assert [m["rms_gap_pct"] for m in floor.metrics] == [0.0, 0.0]
+    assert [m["return_gap_pct"] for m in best.metrics] == [0.0, 0.0]
+    assert all(math.isnan(m[gap]) for m in elsewhere.metrics + shorter.metrics for gap in E.GAPS)  # other episodes
+    assert other.summary()["rms_gap_pct"]["mean"] == pytest.approx(np.mean([m["rms_gap_pct"] for m in other.metrics]))
     tables = R.headline_tables([floor, other])
-    assert f"**{CS}, real actuators**" in tables and "| push |" in tables and METRICS_GAP_HEADER in tables
+    assert f"**{CS}, real actuators**" in tables and "| push |" in tables
+    assert R.LABELS["return_gap_pct"] in tables and R.LABELS["rms_gap_pct"] in tables
 
 
-METRICS_GAP_HEADER = R.LABELS["gap_pct"]
-
-
-def test_compare_shows_the_optimum_floor_and_the_gap(tmp_path):
+def test_compare_shows_the_yardsticks_and_both_gaps(tmp_path):
     from benchmark import compare
 
     out = tmp_path / "cmp"
-    assert compare.main(["--policies", "open-loop", "optimum", "--envs", CS, "--actuators", "real",
+    assert compare.main(["--policies", "open-loop", "optimum", "best-return", "--envs", CS, "--actuators", "real",
                          "--episodes", "2", "--out", str(out), "--no-progress"]) == 0
     rows = {r["policy"]: r for r in csv.DictReader(open(out / "comparison.csv"))}
-    assert list(rows) == ["optimum", "open-loop"]  # the floor first
-    assert float(rows["optimum"]["gap_pct"]) == 0.0
-    assert float(rows["open-loop"]["gap_pct"]) > 30.0
+    assert list(rows) == ["best-return", "optimum", "open-loop"]  # best return first
+    assert float(rows["optimum"]["rms_gap_pct"]) == 0.0 and float(rows["best-return"]["return_gap_pct"]) == 0.0
+    assert float(rows["optimum"]["return_gap_pct"]) > 0.0 and float(rows["best-return"]["rms_gap_pct"]) > 0.0
+    assert float(rows["open-loop"]["rms_gap_pct"]) > 30.0 and float(rows["open-loop"]["return_gap_pct"]) > 30.0
     per = list(csv.DictReader(open(out / "episodes.csv")))
     opt = {r["seed"]: float(r["rms_w_mm"]) for r in per if r["policy"] == "optimum"}
+    best = {r["seed"]: float(r["return"]) for r in per if r["policy"] == "best-return"}
     for r in per:
         if r["policy"] == "open-loop":
-            assert float(r["gap_pct"]) == pytest.approx(100 * (float(r["rms_w_mm"]) / opt[r["seed"]] - 1), rel=1e-9)
+            assert float(r["rms_gap_pct"]) == pytest.approx(100 * (float(r["rms_w_mm"]) / opt[r["seed"]] - 1), rel=1e-9)
+            assert float(r["return_gap_pct"]) == pytest.approx(
+                100 * (best[r["seed"]] - float(r["return"])) / abs(best[r["seed"]]), rel=1e-9)
     text = (out / "comparison.md").read_text()
-    assert "| optimum |" in text and METRICS_GAP_HEADER in text and "decision" in text
+    assert "| optimum |" in text and R.LABELS["return_gap_pct"] in text and "decision" in text
 
 
-def test_compare_gives_an_agent_on_its_own_episodes_its_gap():
-    from benchmark import compare
+def test_compare_gives_an_agent_on_its_own_episodes_its_gaps():
+    from benchmark.evaluate import hidden_floors
 
     delayed = E.evaluate(Constant([0.1]), CS, {**SHORT, "action_delay": 2}, seeds=[1, 2], name="agent")
-    floors = compare.hidden_floors([delayed], [1, 2], progress=False)
-    assert len(floors) == 1 and floors[0].name == "optimum" and E.same_episodes(delayed, floors[0])
-    assert floors[0].trajectories[0].length == 60  # the agent's own time limit
+    floors = hidden_floors([delayed], [1, 2], progress=False)
+    assert sorted(f.name for f in floors) == ["best-return", "optimum"]
+    assert all(E.same_episodes(delayed, f) and f.trajectories[0].length == 60 for f in floors)  # its own time limit
     E.add_optimality_gaps([delayed] + floors)
-    assert all(m["gap_pct"] > 0 for m in delayed.metrics)
-    assert compare.hidden_floors([E.evaluate(Constant([0.0, 0.1]), V0, SHORT, seeds=[1])], [1], progress=False) == []
+    assert all(m["rms_gap_pct"] > 0 and m["return_gap_pct"] > 0 for m in delayed.metrics)
+    free = E.evaluate(Constant([0.0, 0.1]), V0, SHORT, seeds=[1])
+    assert [f.name for f in hidden_floors([free], [1], progress=False)] == ["reference"]
 
 
 def test_solver_fallbacks_are_counted_per_episode():

@@ -144,3 +144,72 @@ def test_periodic_open_loop_is_the_envs_steady_orbit():
     periodic = periodic_optimum(0.4)
     assert ev.metrics[0]["rms_w_mm"] == pytest.approx(periodic["open_loop_rms_w_mm"], rel=0.01)
     assert ev.metrics[0]["peak_w_mm"] == pytest.approx(periodic["open_loop_peak_w_mm"], rel=0.01)
+
+
+# ----- the best return -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def best_episode():
+    best = baselines.make("best-return", CS)
+    return best, E.evaluate(best, CS, seeds=[1000])
+
+
+def test_the_env_reproduces_the_best_returns_prediction(best_episode):
+    best, ev = best_episode
+    assert best.objective == "return" and baselines.make("optimum", CS, objective="return").objective == "return"
+    tr = ev.trajectories[0]
+    assert tr.length == 500 and not tr.terminated and not tr.saturated.any()
+    assert ev.metrics[0]["return"] == pytest.approx(best.plan.predicted_return, rel=1e-9)
+    assert np.max(np.abs(tr.w_mid - best.plan.w)) < 1e-9 * np.max(np.abs(tr.w_mid))
+
+
+def test_no_feasible_perturbation_raises_the_best_return(best_episode):
+    from baselines.optimum import StepCost
+
+    best, ev = best_episode
+    env = gym.make(CS)
+    env.reset(seed=1000)
+    steps, x0 = episode_steps(env)
+    cp = steps.condensed()
+    cost = StepCost.of_env(env)
+    vlim = env.unwrapped.params.voltage_limit
+
+    def episode_return(actions):
+        return cost.episode_return(cp.predict(x0, actions * vlim), actions)
+
+    top = episode_return(best.plan.actions)
+    assert top == pytest.approx(best.plan.predicted_return, rel=1e-12)
+    rng = np.random.default_rng(1)
+    for size in (1e-4, 1e-3, 1e-2, 1e-1, 1.0):
+        for _ in range(40):
+            moved = np.clip(best.plan.actions + size * rng.normal(size=500), -1.0, 1.0)
+            assert episode_return(moved) <= top + 1e-12 * abs(top)
+    rms = E.evaluate(baselines.make("optimum", CS), CS, seeds=[1000])
+    assert rms.metrics[0]["return"] < ev.metrics[0]["return"]  # the RMS floor spends voltage the reward charges
+    assert rms.metrics[0]["rms_w_mm"] <= ev.metrics[0]["rms_w_mm"]
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"action_delay": 2, "omega_ref": 0.25}])
+def test_without_effort_and_rate_the_best_return_is_the_rms_optimum(kwargs):
+    kwargs = {**kwargs, "reward_weights": {"effort": 0.0, "rate": 0.0}}
+    best = baselines.make("best-return", CS, kwargs)
+    floor = baselines.make("optimum", CS, kwargs)
+    a, b = (E.evaluate(p, CS, kwargs, seeds=[1001]) for p in (best, floor))
+    # the same active set; the free actions agree to rounding times the conditioning of H (~1e7)
+    np.testing.assert_array_equal(np.abs(best.plan.actions) == 1.0, np.abs(floor.plan.actions) == 1.0)
+    np.testing.assert_allclose(best.plan.actions, floor.plan.actions, rtol=0, atol=1e-7)
+    assert a.metrics[0]["rms_w_mm"] == pytest.approx(b.metrics[0]["rms_w_mm"], rel=1e-9)
+    assert a.metrics[0]["return"] == pytest.approx(b.metrics[0]["return"], rel=1e-9)
+
+
+def test_the_best_return_honours_the_reward_weights():
+    heavy = {"reward_weights": {"effort": 1.0, "rate": 0.5}, "max_episode_steps": 120}
+    best = baselines.make("best-return", CS, heavy)
+    ev = E.evaluate(best, CS, heavy, seeds=[1002])
+    assert ev.metrics[0]["return"] == pytest.approx(best.plan.predicted_return, rel=1e-9)
+    default = baselines.make("best-return", CS, {"max_episode_steps": 120})
+    E.evaluate(default, CS, {"max_episode_steps": 120}, seeds=[1002])
+    assert np.mean(best.plan.actions**2) < np.mean(default.plan.actions**2)  # effort costs 20x more: less of it
+    with pytest.raises(ValueError, match="objective must be one of"):
+        baselines.make("optimum", CS, objective="speed")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'horizon'"):
+        baselines.make("best-return", CS, horizon=3)

@@ -52,6 +52,33 @@ def test_cli_reduced_grid_writes_tables_score_and_heatmap(tmp_path):
         assert p["score"] == pytest.approx(sum(ok) / len(ok))
     assert R.SCORE_DEFINITION in (out / "robustness.md").read_text()
     assert (out / "robustness.png").stat().st_size > 10_000
+    assert (out / "robustness_regret.png").stat().st_size > 10_000
+    # the regret: a plant-aware floor that no policy beats, the ranking's score its mean
+    assert data["regret_definition"] == R.REGRET_DEFINITION
+    for r in rows:
+        assert float(r["floor_return"]) >= float(r["return"]) and float(r["regret_pct"]) >= 0
+    for p in data["policies"]:
+        assert p["regret_score_pct"] == pytest.approx(sum(c["regret_pct"] for c in p["conditions"]) / 7)
+    assert [p["name"] for p in data["policies"]] == ["open-loop", "pi-dvf"]
+    text = (out / "robustness.md").read_text()
+    assert text.index("| pi-dvf |") < text.index("| open-loop |")  # ranked by regret: pi-dvf damps, open loop fails
+    # the perturbed floor is the perturbed plant's: a softer rod near resonance costs the floor too
+    floor = {c: float(by[("pi-dvf", c)]["floor_return"]) for c in ("nominal", "EI x0.8", "delay 2", "noise 0.01")}
+    assert floor["EI x0.8"] < floor["nominal"] and floor["noise 0.01"] == floor["nominal"]
+    assert floor["delay 2"] <= floor["nominal"]
+
+
+def test_the_mpc_is_near_the_floor_on_the_nominal_plant_and_no_policy_beats_any_floor():
+    grid = [R.NOMINAL, R.Condition("EI x0.8", "EI", {"EI": 0.8}), R.Condition("delay 1", "delay", action_delay=1)]
+    floors = R.plant_floors(CS, grid, {"omega_ref": 0.4}, [1000, 1001])
+    rows = {}
+    for name in ("mpc", "best-return"):
+        result = R.evaluate_policy(PolicyEntry(name, name, "baseline"), CS, grid, 0.4, [1000, 1001], floors=floors)
+        rows[name] = {r["condition"]: r for r in result.rows}
+        assert all(r["regret_pct"] >= -1e-9 for r in result.rows)
+    assert rows["mpc"]["nominal"]["regret_pct"] <= 2.0
+    assert rows["best-return"]["nominal"]["regret_pct"] == pytest.approx(0.0, abs=1e-9)  # given the same plant
+    assert rows["mpc"]["EI x0.8"]["regret_pct"] > rows["mpc"]["nominal"]["regret_pct"]  # its model is now wrong
 
 
 def test_nominal_plant_scores_one():

@@ -30,7 +30,7 @@ MAX_ANGLE_PER_SUBSTEP = 1.0
 
 DEFAULTS: dict[str, Any] = {
     "params": None,
-    "omega_ref": 0.4,
+    "omega_ref": None,
     "omega_ref_range": None,
     "ideal_actuators": False,
     "randomize": None,
@@ -132,6 +132,21 @@ def _weights(value: Any, tid: str) -> dict[str, float]:
     return weights
 
 
+#: The reference speed [omega_1] of an episode when neither omega_ref nor omega_ref_range is given.
+DEFAULT_OMEGA_REF = 0.4
+
+
+def _speed(omega_ref: Any, omega_ref_range: Any) -> tuple[float | None, list[float] | None]:
+    """(omega_ref, omega_ref_range) resolved: one speed, or a range and no single speed."""
+    if omega_ref is not None and omega_ref_range is not None:
+        raise ValueError(f"omega_ref={omega_ref!r} and omega_ref_range={omega_ref_range!r} conflict: the first fixes "
+                         f"the reference speed, the second draws it per episode; give one of them")
+    if omega_ref_range is not None:
+        return None, _pair("omega_ref_range", omega_ref_range, 0.0, 5.0)
+    speed = DEFAULT_OMEGA_REF if omega_ref is None else omega_ref
+    return _real("omega_ref", speed, 0.0, 5.0, open_lo=True), None
+
+
 def env_config(env_id: str, **kwargs: Any) -> dict:
     """Validated, resolved and JSON-able keyword arguments of a task (defaults filled in).
 
@@ -151,9 +166,7 @@ def env_config(env_id: str, **kwargs: Any) -> dict:
     given = {**DEFAULTS, **kwargs}
     nominal = _params(given["params"])
     cfg: dict[str, Any] = {"params": nominal.to_dict()}
-    cfg["omega_ref"] = _real("omega_ref", given["omega_ref"], 0.0, 5.0, open_lo=True)
-    rng = given["omega_ref_range"]
-    cfg["omega_ref_range"] = None if rng is None else _pair("omega_ref_range", rng, 0.0, 5.0)
+    cfg["omega_ref"], cfg["omega_ref_range"] = _speed(given["omega_ref"], given["omega_ref_range"])
     cfg["ideal_actuators"] = _bool("ideal_actuators", given["ideal_actuators"])
     cfg["randomize"] = _randomize(given["randomize"], nominal)
     cfg["obs_noise"] = _real("obs_noise", given["obs_noise"], 0.0, 10.0)

@@ -298,7 +298,9 @@ class SliderCrankEnv(SliderCrankBase, gym.Env):
       about 0.14 ω1 and buckles dynamically above about 0.18 ω1 (docs/model.md), so at the
       default speed it fails at once.
     - ``omega_ref`` (0.4): reference speed in units of ω1; ``omega_ref_range`` ([lo, hi] in
-      ω1 or None): draw it uniformly per episode.
+      ω1 or None): draw it uniformly per episode. Give one of the two: both raise
+      ``ValueError`` (they conflict), and with a range the resolved ``config["omega_ref"]``
+      is None.
     - ``ideal_actuators`` (False): unlimited actuators (action box ±1000).
     - ``randomize`` ({field: [lo, hi]}): per-episode multiplicative factors of parameters,
       uniform; ``env.unwrapped.params`` stays nominal, ``episode_params`` has the drawn ones.
