@@ -5,10 +5,11 @@
 - ``SliderCrankConstantSpeed-v0`` (:class:`SliderCrankConstantSpeedEnv`, vector
   :class:`SliderCrankConstantSpeedVectorEnv`): prescribed crank speed, piezo voltage only.
 
-Both run one compiled batched step (:mod:`.core`); the single env is a batch of one.
-Each task's reward terms, weights, failure rule and observation channels are in
-:mod:`.tasks` (the module to edit, docs/extending.md), the arena's named layout in
-:mod:`.arena`. The SB3 adapter is ``agents/sb3_vec_env.py``.
+Both run one compiled batched step (:mod:`.step`) on a :class:`~.core.BatchCore`; the single
+env is a batch of one. Each task's reward terms, weights, failure rule and observation
+channels are in :mod:`.tasks` (the module to edit, docs/extending.md), the arena's named
+layout in :mod:`.arena`, the info's entries in :mod:`.info`. The SB3 adapter is
+``agents/sb3_vec_env.py``.
 """
 
 from .actions import IDEAL_BOUND, scale_action, unscale_action
