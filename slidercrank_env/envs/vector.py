@@ -154,7 +154,9 @@ class SliderCrankVectorEnv(SliderCrankVectorBase, VectorEnv):
 
     ## Version History
 
-    * v0: Initial version.
+    * v0: Initial version. The episodes' reference speeds in rad/s are
+      ``envs.unwrapped.omega_ref_rad_s`` (formerly ``omega_ref``, the name of the argument
+      in units of ω1); ``info["omega_ref"]`` is unchanged.
 
     ## Example
 
@@ -196,7 +198,9 @@ class SliderCrankConstantSpeedVectorEnv(SliderCrankVectorBase, VectorEnv):
 
     ## Version History
 
-    * v0: Initial version.
+    * v0: Initial version. The episodes' reference speeds in rad/s are
+      ``envs.unwrapped.omega_ref_rad_s`` (formerly ``omega_ref``, the name of the argument
+      in units of ω1); ``info["omega_ref"]`` is unchanged.
 
     ## Example
 
