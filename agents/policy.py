@@ -14,6 +14,7 @@ controller rebuilt from the spec plus the agent's correction.
 
 from __future__ import annotations
 
+import importlib
 import json
 import pickle
 from dataclasses import dataclass
@@ -22,7 +23,27 @@ from typing import Any
 
 import numpy as np
 
-ALGOS = ("ppo", "sac")
+#: The learning algorithms: name -> ``module:class``. A name here plus ``agents/configs/NAME.json``
+#: is all :mod:`agents.train` and :func:`load_agent` need.
+ALGORITHMS = {
+    "ppo": "stable_baselines3:PPO",
+    "sac": "stable_baselines3:SAC",
+    "tqc": "sb3_contrib:TQC",
+    "crossq": "sb3_contrib:CrossQ",
+}
+ALGOS = tuple(ALGORITHMS)
+
+
+def algorithm_class(name: str) -> type:
+    """The stable-baselines3 (or sb3-contrib) class registered as ``name``."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {list(ALGOS)}, got {name!r}")
+    module_name, class_name = ALGORITHMS[name].split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ImportError(f"algo {name!r} needs {module_name}: pip install -e \".[rl]\"") from err
+    return getattr(module, class_name)
 
 
 @dataclass
@@ -108,12 +129,11 @@ def load_agent(path: str | Path):
     meta = json.loads((folder / "meta.json").read_text())
     algo = meta.get("algo")
     if algo not in ALGOS:
-        raise ValueError(f"meta.json algo must be one of {ALGOS}, got {algo!r}")
+        raise ValueError(f"meta.json algo must be one of {list(ALGOS)}, got {algo!r}")
     import torch
-    from stable_baselines3 import PPO, SAC
 
     torch.set_num_threads(1)
-    model = {"ppo": PPO, "sac": SAC}[algo].load(folder / "model.zip", device="cpu")
+    model = algorithm_class(algo).load(folder / "model.zip", device="cpu")
     mean = var = None
     clip, eps = 10.0, 1e-8
     norm_path = folder / "vecnormalize.pkl"

@@ -15,6 +15,8 @@ performance and the agent only has to learn the correction.
   ``"residual"`` in a run's ``config.json`` and ``meta.json``.
 * :class:`ResidualActionWrapper`: the Gymnasium wrapper for training; its action space is
   the residual in [-1, 1]; its observation the env's, optionally followed by the base action.
+* :func:`residual_vec_env`: the same on a stable-baselines3 ``VecEnv`` (the native vector
+  env's adapter), the base controller predicting for all envs in one batched call.
 * :class:`ResidualPolicy`: a trained residual agent as one policy with the SB3 ``predict``
   protocol (the base controller rebuilt from the spec), so it is evaluated by the same
   protocol as every other policy. :func:`agents.policy.load_agent` returns it for a run
@@ -171,6 +173,56 @@ class ResidualActionWrapper(gym.Wrapper):
         if not self.residual_spec.include_base_action:
             return obs
         return np.concatenate([np.asarray(obs, dtype=np.float32), self._base_action])
+
+
+def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = None, **spec: Any):
+    """``venv`` (an SB3 ``VecEnv`` of ``env_id`` with ``env_kwargs``) with the residual action of
+    :class:`ResidualActionWrapper`, the base controller batched over the envs. ``spec``: the
+    :class:`ResidualSpec` fields. Step for step the same as ``ResidualActionWrapper`` on each env
+    (a terminal observation carries the base action applied at that step)."""
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class ResidualVecEnv(VecEnvWrapper):
+        def __init__(self):
+            self.residual_spec = ResidualSpec.from_dict(spec)
+            self.controller = self.residual_spec.controller(env_id, env_kwargs)
+            box = venv.action_space
+            self._low = np.asarray(box.low, dtype=np.float32)
+            self._high = np.asarray(box.high, dtype=np.float32)
+            include = self.residual_spec.include_base_action
+            super().__init__(venv, observation_space=_observation_space(venv.observation_space, box, include),
+                             action_space=spaces.Box(-1.0, 1.0, shape=box.shape, dtype=np.float32))
+            self._base_state = None
+            self._base_actions = np.zeros((venv.num_envs, *box.shape), dtype=np.float32)
+
+        def reset(self):
+            obs = self.venv.reset()
+            self._plan(obs, np.ones(self.num_envs, dtype=bool))
+            return self._observe(obs, self._base_actions)
+
+        def step_async(self, actions):
+            residual = np.asarray(actions).reshape(self._base_actions.shape)
+            self._applied = self._base_actions
+            self.venv.step_async(combine(self._applied, residual, self.residual_spec.scale, self._low, self._high))
+
+        def step_wait(self):
+            obs, rewards, dones, infos = self.venv.step_wait()
+            for i in np.flatnonzero(dones):
+                infos[i]["terminal_observation"] = self._observe(infos[i]["terminal_observation"], self._applied[i])
+            self._plan(obs, dones)
+            return self._observe(obs, self._base_actions), rewards, dones, infos
+
+        def _plan(self, obs, starts) -> None:
+            action, self._base_state = self.controller.predict(obs, state=self._base_state, episode_start=starts,
+                                                               deterministic=True)
+            self._base_actions = np.asarray(action, dtype=np.float32).reshape(self._base_actions.shape)
+
+        def _observe(self, obs, base_actions):
+            if not self.residual_spec.include_base_action:
+                return obs
+            return np.concatenate([np.asarray(obs, dtype=np.float32), base_actions], axis=-1)
+
+    return ResidualVecEnv()
 
 
 class ResidualPolicy:
