@@ -403,7 +403,8 @@ def _cycle(period: float, dt: float, max_periods: int, max_steps: int) -> tuple[
 
 
 def periodic_optimum(omega_ratio: float, env_kwargs: Mapping[str, Any] | None = None, *,
-                     voltage_bound: float | None = None, max_periods: int = 4, max_steps: int = 1000) -> dict:
+                     voltage_bound: float | None = None, max_periods: int = 4, max_steps: int = 1000,
+                     objective: str = "rms") -> dict:
     """Best steady-state RMS and peak w(l/2) at crank speed Omega = omega_ratio omega_1 under
     |V| <= bound, with the task's nominal parameters and actuators (``env_kwargs`` as for
     ``gym.make("SliderCrankConstantSpeed-v0")``; ``omega_ref`` is set here, ``randomize`` is
@@ -420,14 +421,21 @@ def periodic_optimum(omega_ratio: float, env_kwargs: Mapping[str, Any] | None = 
     is the closest to the env's dt (exact where P / dt is rational with a small
     denominator), M at most ``max_steps`` unless one period needs more.
 
+    ``objective`` "rms" minimizes the mean square of w; "return" the task's mean cost per
+    step (vibration, effort and rate with the env's ``reward_weights``, the rate term
+    closing the cycle): the best steady-state return.
+
     Returns a dict: ``rms_w_mm``, ``peak_w_mm`` (RMS and peak |w| over the samples after
-    each step of the RMS-optimal orbit), ``open_loop_rms_w_mm``, ``open_loop_peak_w_mm``
+    each step of the optimal orbit), ``return_per_episode`` (the orbit's mean reward per
+    step times the default episode's 500 steps: its steady-state return), ``open_loop_rms_w_mm``, ``open_loop_peak_w_mm``
     (the same orbit at V = 0), ``saturation`` (fraction of steps at the bound), the inputs
     ``omega_ratio``, ``omega`` [rad/s], ``voltage_bound`` [V], and ``n_periods``,
     ``steps_per_cycle``, ``dt`` (the hold period used [s]), ``floquet_radius`` (largest
     |eigenvalue| of the open-loop monodromy matrix over one period) and
     ``open_loop_stable`` (it is below 1: the open-loop orbit attracts).
     """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k not in ("omega_ref", "omega_ref_range",
                                                                              "randomize")}
     cfg = env_config(CONSTANT_SPEED, **kwargs, omega_ref=omega_ratio)
@@ -440,27 +448,57 @@ def periodic_optimum(omega_ratio: float, env_kwargs: Mapping[str, Any] | None = 
         if not (math.isfinite(bound) and bound >= 0):
             raise ValueError(f"voltage_bound must be a finite non-negative voltage in V, got {voltage_bound!r}")
     key = json.dumps({k: cfg[k] for k in ("params", "omega_ref", "ideal_actuators", "dt")}, sort_keys=True)
-    return dict(_periodic_optimum(key, None if voltage_bound is None else bound, max_periods, max_steps))
+    weights = json.dumps(cfg["reward_weights"], sort_keys=True)
+    return dict(_periodic_optimum(key, weights, None if voltage_bound is None else bound, max_periods, max_steps,
+                                  objective))
 
 
 @lru_cache(maxsize=1024)
-def _periodic_optimum(key: str, voltage_bound: float | None, max_periods: int, max_steps: int) -> dict:
+def _periodic_optimum(key: str, weights: str, voltage_bound: float | None, max_periods: int, max_steps: int,
+                      objective: str) -> dict:
     """:func:`periodic_optimum` of a validated, JSON-encoded config (cached: a frequency grid
     asked twice is solved once)."""
+    from slidercrank_env.envs.config import DEFAULT_EPISODE_STEPS, W_SCALE_PER_LENGTH
+
     cfg = json.loads(key)
     params = nominal_params(cfg)
     bound = action_bound(cfg["ideal_actuators"]) * params.voltage_limit if voltage_bound is None else float(voltage_bound)
     omega, m, M, dt, Hp, gp, radius = _periodic_problem(key, max_periods, max_steps)
-    w_scale = max(float(np.max(np.abs(gp))), 1e-30)
-    v = box_least_squares(Hp / w_scale, gp / w_scale, bound)
+    w_t = json.loads(weights)
+    cost = StepCost(w_t["vibration"], w_t["effort"], w_t["rate"], W_SCALE_PER_LENGTH * params.l)
+    if objective == "rms":
+        w_scale = max(float(np.max(np.abs(gp))), 1e-30)
+        v = box_least_squares(Hp / w_scale, gp / w_scale, bound)
+    else:
+        v = box_least_squares(*_periodic_residuals(Hp, gp, params.voltage_limit, cost), bound / params.voltage_limit)
+        v = v * params.voltage_limit
     w = Hp @ v + gp
+    a = v / params.voltage_limit
+    steady_cost = -StepCost(**{**cost.__dict__, "prev_action": float(a[-1])}).episode_return(w, a) / M
     return {
-        "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound,
+        "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound, "objective": objective,
+        "return_per_episode": -DEFAULT_EPISODE_STEPS * steady_cost,
         "rms_w_mm": float(1e3 * np.sqrt(np.mean(w**2))), "peak_w_mm": float(1e3 * np.max(np.abs(w))),
         "open_loop_rms_w_mm": float(1e3 * np.sqrt(np.mean(gp**2))), "open_loop_peak_w_mm": float(1e3 * np.max(np.abs(gp))),
         "saturation": float(np.mean(np.abs(v) >= bound * (1 - 1e-9))),
         "n_periods": m, "steps_per_cycle": M, "dt": dt, "floquet_radius": radius, "open_loop_stable": radius < 1.0,
     }
+
+
+def _periodic_residuals(Hp: np.ndarray, gp: np.ndarray, voltage_limit: float,
+                        cost: StepCost) -> tuple[np.ndarray, np.ndarray]:
+    """(M, c) with ``||M a + c||^2`` the cost of one cycle of the held actions ``a`` (the rate
+    term closing the cycle: a_(-1) is a_(M-1))."""
+    n = Hp.shape[1]
+    k_v = math.sqrt(cost.vibration) / cost.w_scale
+    blocks, offsets = [Hp * (voltage_limit * k_v)], [gp * k_v]
+    if cost.effort > 0:
+        blocks.append(math.sqrt(cost.effort) * np.eye(n))
+        offsets.append(np.zeros(n))
+    if cost.rate > 0:
+        blocks.append(0.5 * math.sqrt(cost.rate) * (np.eye(n) - np.roll(np.eye(n), -1, axis=1)))
+        offsets.append(np.zeros(n))
+    return np.vstack(blocks), np.concatenate(offsets)
 
 
 @lru_cache(maxsize=8)

@@ -15,8 +15,12 @@ window; the metrics are taken over the last whole crank periods of each speed's 
   shortens the transient; the envs start on the open-loop orbit ("at_speed").
 * window: the fewest whole crank periods 2 pi / omega_ref covering ``min_window_s``,
   rounded to control steps, ending at the last step.
-* metrics: ``rms_w_mm`` and ``peak_w_mm`` over the window; on ``SliderCrank-v0`` also the
-  RMS speed error (theta_dot - omega_ref) / omega_ref [%] and the mean speed / omega_ref.
+* metrics: ``rms_w_mm`` and ``peak_w_mm`` over the window, ``return_per_episode`` (the mean
+  reward per step over the window times the default episode's 500 steps: the steady-state
+  return); on ``SliderCrank-v0`` also the RMS speed error (theta_dot - omega_ref) /
+  omega_ref [%] and the mean speed / omega_ref.
+* gaps: ``return_gap_pct``, % below the periodic best return at that speed, and
+  ``rms_gap_pct``, % above the periodic RMS floor (where those references were computed).
 * failures: an env that terminates (|w| > l/10 or divergence) stops there; its metrics
   are taken over the window before and including the failing step, it is flagged
   ``failed`` (a cross on the figure) and kept in every output.
@@ -24,10 +28,13 @@ window; the metrics are taken over the last whole crank periods of each speed's 
 Reference curves: ``open-loop (rod)``, the steady response of the rod itself at the
 imposed crank speed and zero voltage, integrated with the compiled model over the same
 settling time and window with no failure bound (so the resonance peaks show, beyond the
-env's l/10 limit); and the periodic optimum (``baselines.optimum.periodic_optimum``)
-where that module exists (the ``optimum`` oracle itself, which plans one episode on the
-true state, is not run as a policy here: this curve is its steady-state counterpart). On
-``SliderCrank-v0`` the x-axis is the *reference* speed.
+env's l/10 limit); the periodic optimum (``baselines.optimum.periodic_optimum``), the
+least steady-state RMS any voltage sequence reaches (the RMS floor); and the periodic best
+return (the same problem on the task's reward: vibration, effort and rate), the floor of
+the return gap. The oracles themselves, which plan one episode on the true state, are not
+run as policies here: these curves are their steady-state counterparts. On
+``SliderCrank-v0`` the x-axis is the *reference* speed and the references are those of
+the same rod at the imposed speed.
 
 Writes under ``--out`` (default ``results/frequency_response``): ``frequency_response.csv``
 (one row per policy and speed), ``frequency_response.json`` (protocol, command, notices,
@@ -50,21 +57,31 @@ from pathlib import Path
 
 import numpy as np
 
-from slidercrank_env.envs.config import CONSTANT_SPEED, TASK_IDS, W_FAIL_PER_LENGTH, env_config, nominal_params, task_id
+from slidercrank_env.envs.config import (
+    CONSTANT_SPEED,
+    TASK_IDS,
+    W_FAIL_PER_LENGTH,
+    W_SCALE_PER_LENGTH,
+    env_config,
+    nominal_params,
+    task_id,
+)
 
 from .evaluate import _json_arg
 from .policy_sets import PolicyEntry, batched, select, task_kwargs
 
 OPEN_LOOP_REFERENCE = "open-loop (rod)"
 OPTIMUM_REFERENCE = "periodic optimum"
+BEST_RETURN_REFERENCE = "periodic best return"
 #: Held voltages per cycle of the periodic optimum: one crank period (its hold period then
 #: differs from dt by under dt / 2 per period, 0.1 % at Omega = 0.1) unless more periods fit
 #: in this many steps; the solve is cubic in it.
 OPTIMUM_MAX_STEPS = 400
 #: Bottom of the figure's deflection axes [mm]; the exact values are in the CSV and JSON.
 PLOT_FLOOR_MM = 0.01
-COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "rms_w_mm", "peak_w_mm", "failed",
-           "failure_time_s", "window_s", "periods", "speed_err_pct", "mean_speed_ratio")
+COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "return_per_episode", "return_gap_pct",
+           "rms_w_mm", "rms_gap_pct", "peak_w_mm", "failed", "failure_time_s", "window_s", "periods", "speed_err_pct",
+           "mean_speed_ratio")
 
 
 def default_speeds() -> np.ndarray:
@@ -138,11 +155,32 @@ class Curve:
     failure_time_s: np.ndarray
     speed_err_pct: np.ndarray
     mean_speed_ratio: np.ndarray
+    return_per_episode: np.ndarray
     note: str = ""
+    return_gap_pct: np.ndarray | None = None
+    rms_gap_pct: np.ndarray | None = None
+
+    def add_gaps(self, best_return: Curve | None, rms_floor: Curve | None) -> None:
+        """The gaps to the references at the speeds both curves have (NaN elsewhere)."""
+        from slidercrank_env.evaluation import gap_pct
+
+        for attr, ref, metric, higher in (("return_gap_pct", best_return, "return_per_episode", True),
+                                          ("rms_gap_pct", rms_floor, "rms_w_mm", False)):
+            gaps = np.full(len(self.omega_ratio), np.nan)
+            if ref is not None:
+                best = dict(zip(np.round(ref.omega_ratio, 6), getattr(ref, metric)))
+                for i, om in enumerate(np.round(self.omega_ratio, 6)):
+                    if om in best and not self.failed[i]:
+                        gaps[i] = gap_pct(float(getattr(self, metric)[i]), float(best[om]), higher)
+            setattr(self, attr, gaps)
 
     def rows(self, env_id: str, omega_1: float, window_s: np.ndarray, periods: np.ndarray) -> list[dict]:
+        nan = np.full(len(self.omega_ratio), np.nan)
+        gaps = {k: nan if getattr(self, k) is None else getattr(self, k) for k in ("return_gap_pct", "rms_gap_pct")}
         return [{"policy": self.name, "kind": self.kind, "env": env_id, "omega_ratio": float(om),
-                 "omega_ref_rad_s": float(om * omega_1), "rms_w_mm": float(self.rms_w_mm[i]),
+                 "omega_ref_rad_s": float(om * omega_1), "return_per_episode": float(self.return_per_episode[i]),
+                 "return_gap_pct": float(gaps["return_gap_pct"][i]), "rms_gap_pct": float(gaps["rms_gap_pct"][i]),
+                 "rms_w_mm": float(self.rms_w_mm[i]),
                  "peak_w_mm": float(self.peak_w_mm[i]), "failed": int(self.failed[i]),
                  "failure_time_s": float(self.failure_time_s[i]), "window_s": float(window_s[i]),
                  "periods": int(periods[i]), "speed_err_pct": float(self.speed_err_pct[i]),
@@ -169,20 +207,20 @@ def sweep_policy(policy, env_id: str, env_kwargs: dict, ratios: np.ndarray, prot
         omegas = np.asarray(ratios, dtype=np.float64) * p.omega_1
         window, _periods = protocol.windows(omegas, dt)
         total = math.ceil(protocol.settle_s(p.zeta, p.omega_1) / dt) + int(window.max())
-        w, speed, end = _lockstep(policy, envs, total, protocol.seed, bar)
+        w, speed, reward, end = _lockstep(policy, envs, total, protocol.seed, bar)
     finally:
         for env in envs:
             env.close()
-    return _measure(name, kind, ratios, omegas, w, speed, end, window, dt, task_id(env_id) != CONSTANT_SPEED)
+    return _measure(name, kind, ratios, omegas, w, speed, end, window, dt, task_id(env_id) != CONSTANT_SPEED, reward)
 
 
 def _lockstep(policy, envs: list, total: int, seed: int, bar):
     """Step the envs together for ``total`` steps (an env stops at its termination);
-    returns w_mid and theta_dot (total, K) and each env's number of steps run."""
+    returns w_mid, theta_dot and the reward (total, K) and each env's number of steps run."""
     K = len(envs)
     obs = np.concatenate([env.reset(seed=seed)[0] for env in envs])
     policy = batched(policy, obs)
-    w, speed = np.full((total, K), np.nan), np.full((total, K), np.nan)
+    w, speed, reward = np.full((total, K), np.nan), np.full((total, K), np.nan), np.full((total, K), np.nan)
     end = np.full(K, total)
     alive = list(range(K))
     state, start = None, np.ones(K, dtype=bool)
@@ -192,9 +230,9 @@ def _lockstep(policy, envs: list, total: int, seed: int, bar):
         start = np.zeros(K, dtype=bool)
         still = []
         for b in alive:
-            o, _r, terminated, _truncated, info = envs[b].step(action[b:b + 1])
+            o, r, terminated, _truncated, info = envs[b].step(action[b:b + 1])
             obs[b] = o[0]
-            w[k, b], speed[k, b] = info["w_mid"][0], info["theta_dot"][0]
+            w[k, b], speed[k, b], reward[k, b] = info["w_mid"][0], info["theta_dot"][0], r[0]
             if terminated[0]:
                 end[b] = k + 1
             else:
@@ -204,18 +242,22 @@ def _lockstep(policy, envs: list, total: int, seed: int, bar):
             bar.update(50)
         if not alive:
             break
-    return w, speed, end
+    return w, speed, reward, end
 
 
-def _measure(name, kind, ratios, omegas, w, speed, end, window, dt, free_crank: bool) -> Curve:
+def _measure(name, kind, ratios, omegas, w, speed, end, window, dt, free_crank: bool, reward=None) -> Curve:
+    from slidercrank_env.envs.config import DEFAULT_EPISODE_STEPS
+
     K = len(ratios)
-    out = {key: np.full(K, np.nan) for key in ("rms", "peak", "err", "mean")}
+    out = {key: np.full(K, np.nan) for key in ("rms", "peak", "err", "mean", "return")}
     for b in range(K):
         stop = int(end[b])
         seg = slice(max(0, stop - int(window[b])), stop)
         wb = w[seg, b] * 1e3
         out["rms"][b] = math.sqrt(float(np.mean(wb**2)))
         out["peak"][b] = float(np.max(np.abs(wb)))
+        if reward is not None:
+            out["return"][b] = DEFAULT_EPISODE_STEPS * float(np.mean(reward[seg, b]))
         if free_crank:
             err = speed[seg, b] - omegas[b]
             out["err"][b] = 100 * math.sqrt(float(np.mean(err**2))) / omegas[b]
@@ -225,7 +267,7 @@ def _measure(name, kind, ratios, omegas, w, speed, end, window, dt, free_crank: 
     failed = end < w.shape[0]
     fail_t = np.where(failed, end * dt, np.nan)
     return Curve(name, kind, np.asarray(ratios, dtype=np.float64), out["rms"], out["peak"], failed, fail_t,
-                 out["err"], out["mean"])
+                 out["err"], out["mean"], out["return"])
 
 
 # ----- reference curves ----------------------------------------------------------------------
@@ -253,6 +295,9 @@ def open_loop_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, proto
     diverged = ~np.all(np.isfinite(w), axis=0) | (np.nanmax(np.abs(w), axis=0) > p.l)
     w[:, diverged] = np.nan
     curve = _measure(OPEN_LOOP_REFERENCE, "reference", ratios, omegas, w, w, np.full(K, total), window, dt, False)
+    if task_id(env_id) == CONSTANT_SPEED:  # zero voltage: the vibration term alone
+        w_scale_mm = 1e3 * W_SCALE_PER_LENGTH * p.l
+        curve.return_per_episode = -cfg["reward_weights"]["vibration"] * (curve.rms_w_mm / w_scale_mm) ** 2 * 500
     curve.failed = diverged
     curve.speed_err_pct[:] = np.nan
     curve.mean_speed_ratio[:] = np.nan
@@ -273,29 +318,37 @@ def optimum_speeds(ratios: np.ndarray, step: float) -> np.ndarray:
 
 
 def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
-                      progress: bool = False) -> tuple[Curve | None, str]:
-    """The periodic optimum per speed (``baselines.optimum.periodic_optimum``: the least
-    steady-state RMS any voltage sequence reaches at the imposed crank speed), or a notice
-    why it is missing. On ``SliderCrank-v0`` it is the imposed-speed optimum of the same rod."""
+                      progress: bool = False) -> tuple[list[Curve], str]:
+    """The periodic RMS floor and the periodic best return per speed
+    (``baselines.optimum.periodic_optimum`` with each objective) at the imposed crank speed,
+    or a notice why they are missing. On ``SliderCrank-v0`` they are those of the same rod at
+    the imposed speed."""
     from tqdm.auto import tqdm
 
-    try:
-        from baselines.optimum import periodic_optimum
-    except ImportError:
-        return None, f"{OPTIMUM_REFERENCE}: baselines.optimum.periodic_optimum is not available, curve skipped"
+    from baselines.optimum import periodic_optimum
+
     K = len(ratios)
-    rms, peak = np.full(K, np.nan), np.full(K, np.nan)
-    kwargs = {k: v for k, v in env_kwargs.items() if k in ("params", "ideal_actuators", "dt")}
+    found = {name: {key: np.full(K, np.nan) for key in ("rms_w_mm", "peak_w_mm", "return_per_episode")}
+             for name in (OPTIMUM_REFERENCE, BEST_RETURN_REFERENCE)}
+    kwargs = {k: v for k, v in env_kwargs.items() if k in ("params", "ideal_actuators", "dt", "reward_weights")}
+    if task_id(env_id) != CONSTANT_SPEED:
+        kwargs.pop("reward_weights", None)  # the free crank's tracking term has no imposed-speed counterpart
     try:
-        for i, om in enumerate(tqdm(ratios, desc=OPTIMUM_REFERENCE, unit="speed", disable=not progress)):
-            result = periodic_optimum(float(om), kwargs, max_steps=OPTIMUM_MAX_STEPS)
-            rms[i], peak[i] = float(result["rms_w_mm"]), float(result["peak_w_mm"])
+        for i, om in enumerate(tqdm(ratios, desc="periodic optima", unit="speed", disable=not progress)):
+            for name, objective in ((OPTIMUM_REFERENCE, "rms"), (BEST_RETURN_REFERENCE, "return")):
+                result = periodic_optimum(float(om), kwargs, max_steps=OPTIMUM_MAX_STEPS, objective=objective)
+                for key, values in found[name].items():
+                    values[i] = float(result[key])
     except ValueError as err:
-        return None, f"{OPTIMUM_REFERENCE}: not defined here ({err}), curve skipped"
-    nan = np.full(K, np.nan)
+        return [], f"{OPTIMUM_REFERENCE}: not defined here ({err}), curves skipped"
     note = "imposed crank speed" + ("" if task_id(env_id) == CONSTANT_SPEED else " (the free crank's rod)")
-    return Curve(OPTIMUM_REFERENCE, "reference", np.asarray(ratios, dtype=np.float64), rms, peak,
-                 np.zeros(K, dtype=bool), nan, nan.copy(), nan.copy(), note=note), ""
+    curves = []
+    for name, values in found.items():
+        nan = np.full(K, np.nan)
+        curves.append(Curve(name, "reference", np.asarray(ratios, dtype=np.float64), values["rms_w_mm"],
+                            values["peak_w_mm"], np.zeros(K, dtype=bool), nan, nan.copy(), nan.copy(),
+                            values["return_per_episode"], note=note))
+    return curves, ""
 
 
 # ----- outputs -------------------------------------------------------------------------------
@@ -321,9 +374,11 @@ def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np
                                        "run is measured over the window ending at its failure"},
             "notices": notices, "omega_ratio": [float(x) for x in ratios],
             "curves": [{"name": c.name, "kind": c.kind, "note": c.note,
-                        **{k: _listed(getattr(c, k)) for k in ("omega_ratio", "rms_w_mm", "peak_w_mm", "failed",
-                                                               "failure_time_s",
-                                                               "speed_err_pct", "mean_speed_ratio")}}
+                        **{k: _listed(getattr(c, k)) for k in ("omega_ratio", "return_per_episode", "rms_w_mm",
+                                                               "peak_w_mm", "failed", "failure_time_s",
+                                                               "speed_err_pct", "mean_speed_ratio")},
+                        **{k: _listed(getattr(c, k)) for k in ("return_gap_pct", "rms_gap_pct")
+                           if getattr(c, k) is not None}}
                        for c in curves]}
     json_path.write_text(json.dumps(data, indent=2))
     plot(curves, png_path, env_id, p.l * 1e3)
@@ -350,8 +405,11 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
     panels = [("rms_w_mm", "RMS w(l/2) [mm]"), ("peak_w_mm", "peak |w(l/2)| [mm]")]
     if free:
         panels.append(("speed_err_pct", "RMS speed error [%]"))
+    else:
+        panels.insert(0, ("cost", "steady-state cost per episode\n(- return over 500 steps)"))
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.3 * len(panels)), sharex=True)
-    styles = {OPEN_LOOP_REFERENCE: dict(color="k", ls="--", lw=1.2), OPTIMUM_REFERENCE: dict(color="k", ls=":", lw=1.6)}
+    styles = {OPEN_LOOP_REFERENCE: dict(color="k", ls="--", lw=1.2), OPTIMUM_REFERENCE: dict(color="k", ls=":", lw=1.6),
+              BEST_RETURN_REFERENCE: dict(color="m", ls="-", lw=2.0, alpha=0.6)}
     policy_index = 0
     for c in curves:
         if c.kind == "reference":
@@ -360,8 +418,11 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
             style = dict(color=f"C{policy_index % 10}", ls="-", lw=1.1, marker="o", ms=2.5)
             policy_index += 1
         for ax, (key, _label) in zip(axes, panels):
-            y = getattr(c, key)
-            y = y if key == "speed_err_pct" else np.maximum(y, PLOT_FLOOR_MM)
+            if key == "cost":
+                y = np.maximum(-c.return_per_episode, PLOT_FLOOR_MM)
+            else:
+                y = getattr(c, key)
+                y = y if key == "speed_err_pct" else np.maximum(y, PLOT_FLOOR_MM)
             if c.kind == "reference" and key == "speed_err_pct":
                 continue
             ax.plot(c.omega_ratio, np.where(c.failed, np.nan, y), label=c.name, **style)
@@ -370,11 +431,14 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
         if c.kind == "reference" and c.failed.any():
             axes[0].plot(c.omega_ratio[c.failed], np.full(int(c.failed.sum()), rod_mm), "^", color="k", ms=5,
                          label=f"{c.name}: diverged (> l)")
-    axes[1].axhline(fail_mm, color="r", lw=0.8, alpha=0.6)
-    axes[1].text(axes[1].get_xlim()[0], fail_mm, " failure bound l/10", color="r", fontsize=7, va="bottom")
+    peak_ax = axes[[key for key, _ in panels].index("peak_w_mm")]
+    peak_ax.axhline(fail_mm, color="r", lw=0.8, alpha=0.6)
+    peak_ax.text(peak_ax.get_xlim()[0], fail_mm, " failure bound l/10", color="r", fontsize=7, va="bottom")
     for ax, (key, label) in zip(axes, panels):
         ax.set_ylabel(label)
-        if key != "speed_err_pct":
+        if key == "cost":
+            ax.set_yscale("log")
+        elif key != "speed_err_pct":
             ax.set_yscale("log")
             ax.set_ylim(PLOT_FLOOR_MM * 0.8, 2 * rod_mm)
         ax.grid(alpha=0.3, which="both")
@@ -424,12 +488,12 @@ def run(args: argparse.Namespace) -> int:
     curves = sweep_entries(entries, env_id, ratios, protocol, task_kwargs(env_kwargs), progress=not args.no_progress)
     if not args.no_references:
         curves.append(open_loop_reference(env_id, task_kwargs(env_kwargs), ratios, protocol))
-        optimum, notice = optimum_reference(env_id, task_kwargs(env_kwargs), optimum_speeds(ratios, args.optimum_step),
-                                            not args.no_progress)
-        if optimum is not None:
-            curves.append(optimum)
+        optima, notice = optimum_reference(env_id, task_kwargs(env_kwargs), optimum_speeds(ratios, args.optimum_step),
+                                           not args.no_progress)
+        curves += optima
         if notice:
             notices.append(notice)
+        add_gaps(curves, env_id)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     paths = write_outputs(curves, env_id, env_kwargs, ratios, protocol, args.out, notices, command)
     for notice in notices:
@@ -437,6 +501,16 @@ def run(args: argparse.Namespace) -> int:
     print(summary_text(curves))
     print(f"\nwrote {', '.join(str(p) for p in paths)}")
     return 0
+
+
+def add_gaps(curves: list[Curve], env_id: str) -> None:
+    """Every policy curve's gaps to the periodic references among ``curves``. On the free
+    crank only the RMS gap: its reward's tracking term has no imposed-speed counterpart."""
+    by_name = {c.name: c for c in curves if c.kind == "reference"}
+    best = by_name.get(BEST_RETURN_REFERENCE) if task_id(env_id) == CONSTANT_SPEED else None
+    for c in curves:
+        if c.kind != "reference":
+            c.add_gaps(best, by_name.get(OPTIMUM_REFERENCE))
 
 
 def sweep_entries(entries: list[PolicyEntry], env_id: str, ratios: np.ndarray, protocol: SteadyState,

@@ -24,14 +24,14 @@ def _rows(path):
 
 def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     out = tmp_path / "fr"
-    rc = cli(["frequency-response", "--policies", "open-loop", "fl", "--speeds", "0.4,0.5",
-              "--settle-decays", "0.5", "--window", "0.5", "--optimum-step", "0.5", "--out", str(out),
+    rc = cli(["frequency-response", "--policies", "open-loop", "fl", "--speeds", "0.25,0.4,0.5",
+              "--settle-decays", "0.5", "--window", "0.5", "--optimum-step", "0.25", "--out", str(out),
               "--no-progress"])
     assert rc == 0
     rows = _rows(out / "frequency_response.csv")
     assert tuple(rows[0]) == F.COLUMNS
     names = {r["policy"] for r in rows}
-    optimum = {F.OPTIMUM_REFERENCE} if _has_optimum() else set()
+    optimum = {F.OPTIMUM_REFERENCE, F.BEST_RETURN_REFERENCE}
     assert names == {"open-loop", "fl", F.OPEN_LOOP_REFERENCE} | optimum
     for r in rows:
         assert np.isfinite(float(r["rms_w_mm"])) and float(r["peak_w_mm"]) >= float(r["rms_w_mm"]) > 0
@@ -41,21 +41,36 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     assert by[("open-loop", 0.4)]["failed"] == "0"
     assert float(by[("open-loop", 0.5)]["peak_w_mm"]) > 30.0
     data = json.loads((out / "frequency_response.json").read_text())
-    assert data["omega_ratio"] == [0.4, 0.5]
+    assert data["omega_ratio"] == [0.25, 0.4, 0.5]
     assert {c["name"] for c in data["curves"]} == names
-    assert any("periodic optimum" in n for n in data["notices"]) != _has_optimum()
+    assert not data["notices"]
     assert (out / "frequency_response.png").stat().st_size > 10_000
-    if optimum:  # the floor of the steady states, below the rod's open-loop orbit at the 1/2 resonance
-        assert (F.OPTIMUM_REFERENCE, 0.4) not in by  # only at multiples of --optimum-step
-        assert float(by[(F.OPTIMUM_REFERENCE, 0.5)]["rms_w_mm"]) < float(by[(F.OPEN_LOOP_REFERENCE, 0.5)]["rms_w_mm"])
+    # the floors of the steady states, below the rod's open-loop orbit at the 1/2 resonance
+    assert (F.OPTIMUM_REFERENCE, 0.4) not in by  # only at multiples of --optimum-step
+    assert float(by[(F.OPTIMUM_REFERENCE, 0.5)]["rms_w_mm"]) < float(by[(F.OPEN_LOOP_REFERENCE, 0.5)]["rms_w_mm"])
+    best, floor = by[(F.BEST_RETURN_REFERENCE, 0.25)], by[(F.OPTIMUM_REFERENCE, 0.25)]
+    assert float(best["return_per_episode"]) > float(floor["return_per_episode"])  # the RMS floor pays in voltage
+    assert float(best["rms_w_mm"]) > float(floor["rms_w_mm"])
+    # both gaps, against the references at that speed only
+    fl = by[("fl", 0.25)]
+    assert fl["failed"] == "0" and float(fl["return_gap_pct"]) > 0 and float(fl["rms_gap_pct"]) > 0
+    assert by[("fl", 0.4)]["return_gap_pct"] == "nan"
+    assert float(fl["return_gap_pct"]) == pytest.approx(
+        100 * (float(best["return_per_episode"]) - float(fl["return_per_episode"]))
+        / abs(float(best["return_per_episode"])), rel=1e-9)
 
 
-def _has_optimum() -> bool:
-    try:
-        from baselines.optimum import periodic_optimum  # noqa: F401
-    except ImportError:
-        return False
-    return True
+def test_periodic_best_return_without_effort_and_rate_is_the_rms_floor():
+    from baselines.optimum import periodic_optimum
+
+    free = {"reward_weights": {"effort": 0.0, "rate": 0.0}}
+    rms = periodic_optimum(0.3, free, max_steps=200)
+    best = periodic_optimum(0.3, free, max_steps=200, objective="return")
+    assert best["rms_w_mm"] == pytest.approx(rms["rms_w_mm"], rel=1e-7)
+    assert best["return_per_episode"] == pytest.approx(rms["return_per_episode"], rel=1e-7)
+    charged = periodic_optimum(0.3, max_steps=200, objective="return")
+    assert charged["return_per_episode"] < best["return_per_episode"]  # effort and rate cost something
+    assert charged["return_per_episode"] > periodic_optimum(0.3, max_steps=200)["return_per_episode"]
 
 
 def test_env_open_loop_settles_onto_the_rod_reference():
