@@ -39,28 +39,27 @@ def test_import_slidercrank_env_is_light():
     assert not loaded & heavy, f"import slidercrank_env loaded {sorted(loaded & heavy)}"
 
 
-def test_import_physics_has_no_gym_or_torch(tmp_path):
+def test_import_physics_has_no_gym_or_torch():
     """The physics layer works with gymnasium, torch and the upper layers made unimportable.
 
-    ``slidercrank_env/__init__`` registers the Gymnasium ids, so the physics folder is loaded
-    here as a stand-alone package: its own imports are all that run."""
+    ``slidercrank_env/__init__`` registers the Gymnasium ids, so the package is loaded here
+    without running it: the physics' own imports (and the compile toolkit, ``_jit``) are all
+    that run."""
     blocked = ["gymnasium", "gym", "torch", "stable_baselines3", "matplotlib", "agents", "baselines"]
     statement = (
-        "import importlib.util\n"
+        "import importlib, types\n"
         f"for name in {blocked!r}: sys.modules[name] = None\n"
-        "spec = importlib.util.spec_from_file_location('physics_alone', "
-        f"{str(REPO / 'slidercrank_env' / 'physics' / '__init__.py')!r}, "
-        f"submodule_search_locations=[{str(REPO / 'slidercrank_env' / 'physics')!r}])\n"
-        "mod = importlib.util.module_from_spec(spec); sys.modules['physics_alone'] = mod\n"
-        "spec.loader.exec_module(mod)\n"
+        "package = types.ModuleType('slidercrank_env')\n"
+        f"package.__path__ = [{str(REPO / 'slidercrank_env')!r}]; sys.modules['slidercrank_env'] = package\n"
+        "mod = importlib.import_module('slidercrank_env.physics')\n"
         "m = mod.SliderCrankModel(mod.SliderCrankParams.paper())\n"
         "assert m.energy([0.1, 0.0], [1.0, 0.0]) > 0\n"
+        "ours = {name for name in sys.modules if name.startswith('slidercrank_env.')}\n"
+        "assert {name.split('.')[1] for name in ours} == {'physics', '_jit', 'errors'}, sorted(ours)\n"
         "[sys.modules.pop(name) for name in " + repr(blocked) + "]"
     )
-    # a private numba cache: the shared one would unpickle kernels under the package's name
-    loaded = _modules_after_import(statement, NUMBA_CACHE_DIR=str(tmp_path))
-    assert "physics_alone" in loaded and "numba" in loaded      # it really loaded and compiled
-    assert "slidercrank_env" not in loaded
+    loaded = _modules_after_import(statement)
+    assert "numba" in loaded  # it really loaded and compiled
     assert not loaded & set(blocked), f"physics pulled in {sorted(loaded & set(blocked))}"
 
 
