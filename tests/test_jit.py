@@ -122,10 +122,11 @@ def _reached_modules(functions) -> set[str]:
         if isinstance(value, numba.core.extending._Intrinsic):
             modules.add(value._defn.__module__)
             continue
+        name = getattr(value, "__module__", None)
+        if not (isinstance(name, str) and name.startswith("slidercrank_env.")):
+            continue
         if not isinstance(value, FunctionType):
-            name = getattr(value, "__module__", None)
-            if isinstance(name, str) and name.startswith("slidercrank_env."):
-                modules.add(name)
+            modules.add(name)
             continue
         if value.__code__ in seen:
             continue
