@@ -40,10 +40,11 @@ TRIAL is ``ALGO_TASK_sSEED`` (plus ``_envI`` / ``_hpJ`` when those axes have sev
 
 Faults: Tune retries a failed trial ``max_failures`` times. ``--resume`` reruns a sweep in
 its folder: a trial whose ``trial.json`` exists and holds the same trial config is not run
-again; a partial run folder (a trial killed mid-training) is deleted and trained afresh.
-The run folders are the state, so resuming works after any kill and on another cluster.
-Trainings are seeded (torch threads 1), so a resumed sweep gives the results of an
-uninterrupted one.
+again; a partial run folder (a trial killed mid-training) continues from its latest
+checkpoint, as ``slidercrank train --resume`` does (a folder of another config is deleted
+and trained afresh). The run folders are the state, so resuming works after any kill and on
+another cluster. Trainings are seeded (torch threads 1) and checkpoints hold the envs and
+random generators, so a resumed sweep gives the results of an uninterrupted one.
 
 Ray is imported only when a sweep runs (``pip install -e ".[ray]"``).
 """
@@ -283,16 +284,27 @@ def _final_eval(run_dir: Path) -> tuple[float, int]:
     return float(data["results"][-1].mean()), int(data["timesteps"][-1])
 
 
-def execute_trial(config: dict, run_dir: str | Path, torch_threads: int = 1, eval_episodes: int = 0) -> dict:
-    """Train one trial into ``run_dir`` (deleting a partial folder first); returns its record."""
-    from agents.train import train
+def _train_trial(config: dict, run_dir: Path, torch_threads: int) -> None:
+    """Train the trial into ``run_dir``, continuing a partial run of the same config."""
+    from agents.train import ResumeRefused, train
 
+    def go(resume: bool) -> None:
+        train(config["algo"], config["task"], run_dir, seed=config["seed"], torch_threads=torch_threads, quiet=True,
+              command=f"slidercrank sweep (trial {config['trial']})", overrides=config["overrides"], resume=resume)
+
+    if run_dir.exists():
+        try:
+            return go(resume=True)
+        except ResumeRefused:
+            shutil.rmtree(run_dir)
+    go(resume=False)
+
+
+def execute_trial(config: dict, run_dir: str | Path, torch_threads: int = 1, eval_episodes: int = 0) -> dict:
+    """Train one trial into ``run_dir`` (continuing a partial run); returns its record."""
     started = time.time()
     run_dir = Path(run_dir)
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    train(config["algo"], config["task"], run_dir, seed=config["seed"], torch_threads=torch_threads, quiet=True,
-          command=f"slidercrank sweep (trial {config['trial']})", overrides=config["overrides"])
+    _train_trial(config, run_dir, torch_threads)
     meta = json.loads((run_dir / "meta.json").read_text())
     final_return, final_step = _final_eval(run_dir)
     record = {"config": config, "final_eval_return": final_return, "final_eval_timestep": final_step,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -81,30 +82,50 @@ def test_four_tiny_trainings_run_as_tune_trials(uninterrupted):
 
 def test_killed_sweep_resumes_without_retraining_and_matches(uninterrupted, local_ray, tmp_path):
     """Seed 0 of the tiny grid (a PPO and a SAC trial), "killed" after the PPO trial and in the
-    middle of the SAC one, then resumed: the same results as the uninterrupted sweep's."""
+    middle of the SAC one (after its checkpoint at step 152), then resumed: the SAC trial
+    continues from its checkpoint, and both give the uninterrupted sweep's results."""
     out = tmp_path / "tiny"
     from benchmark.sweep import run_sweep
 
     first = run_sweep(_tiny(seeds=[0], exclude=[{"algo": "sac"}]), out, progress=False)
     assert [r["status"] for r in first] == ["done"]
     finished = {r["trial"]: _stamps(out / r["run_dir"]) for r in first}
-    partial = out / "trials" / "sac_SliderCrankConstantSpeed-v0_s0"  # killed mid-training: no trial.json
-    partial.mkdir()
-    (partial / "config.json").write_text("{}")
+    name = "sac_SliderCrankConstantSpeed-v0_s0"
+    partial = out / "trials" / name
+    shutil.copytree(uninterrupted / "trials" / name, partial)
+    for leftover in ("trial.json", "meta.json", "model.zip", "vecnormalize.pkl", "learning_curve.csv"):
+        (partial / leftover).unlink()
+    assert [p.name for p in (partial / "checkpoints").glob("*.zip")] == ["model_152_steps.zip"]
     with pytest.raises(ValueError, match="--resume"):
         run_sweep(_tiny(seeds=[0]), out, progress=False)
 
     rows = run_sweep(_tiny(seeds=[0]), out, resume=True, progress=False)
-    assert [r["trial"] for r in rows] == ["ppo_SliderCrankConstantSpeed-v0_s0", "sac_SliderCrankConstantSpeed-v0_s0"]
+    assert [r["trial"] for r in rows] == ["ppo_SliderCrankConstantSpeed-v0_s0", name]
     assert [r["status"] for r in rows] == ["done"] * 2
     assert {r["trial"]: _stamps(out / r["run_dir"]) for r in rows[:1]} == finished
-    assert (partial / "model.zip").is_file() and read_trial(partial) is not None
+    assert read_trial(partial) is not None
+    assert json.loads((partial / "meta.json").read_text())["resumed_from_step"] == 152
     reference = [r for r in json.loads((uninterrupted / "summary.json").read_text()) if r["seed"] == 0]
     assert [r["final_eval_return"] for r in rows] == [r["final_eval_return"] for r in reference]
     for row in rows:
         ours, theirs = out / row["run_dir"], uninterrupted / row["run_dir"]
-        assert np.array_equal(np.load(ours / "evaluations.npz")["results"], np.load(theirs / "evaluations.npz")["results"])
+        for key in ("timesteps", "results"):
+            assert np.array_equal(np.load(ours / "evaluations.npz")[key], np.load(theirs / "evaluations.npz")[key])
         assert all(np.array_equal(a, b) for a, b in zip(_parameters(ours), _parameters(theirs)))
+
+
+def test_a_trial_folder_of_another_config_is_trained_afresh(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from benchmark.sweep import execute_trial
+
+    trial = _tiny(algos=["ppo"], seeds=[0]).trials()[0]
+    run_dir = tmp_path / trial.trial_id
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    record = execute_trial(trial.config(), run_dir)
+    assert record["final_eval_timestep"] == 256 and read_trial(run_dir) == json.loads(json.dumps(record))
+    assert json.loads((run_dir / "config.json").read_text())["seed"] == 0
+    assert "resumed_from_step" not in json.loads((run_dir / "meta.json").read_text())
 
 
 def test_a_failing_trial_is_retried_and_reported(local_ray, tmp_path):
