@@ -43,21 +43,32 @@ from .practitioner import OpenLoop, PIModalVelocityFeedback
 from .reference import Reference
 from .sliding_mode import SlidingMode
 
-BASELINES: dict[str, tuple[type[Controller], dict[str, Any]]] = {
-    "fl": (FeedbackLinearization, {}),
-    "smc-sign": (SlidingMode, {"variant": "sign"}),
-    "smc-eq": (SlidingMode, {"variant": "equivalent"}),
-    "smc-bl": (SlidingMode, {"variant": "boundary_layer"}),
-    "pi-dvf": (PIModalVelocityFeedback, {}),
-    "open-loop": (OpenLoop, {}),
-    "mpc": (MPC, {}),
-    "optimum": (Optimum, {}),
-    "best-return": (BestReturn, {}),
-    "reference": (Reference, {}),
-}
+#: Every baseline, in table order: its class and the constructor options it is registered with.
+REGISTERED: tuple[tuple[type, dict[str, Any]], ...] = (
+    (FeedbackLinearization, {}),
+    *((SlidingMode, {"variant": variant}) for variant in SlidingMode.variant_names),
+    (PIModalVelocityFeedback, {}),
+    (OpenLoop, {}),
+    (MPC, {}),
+    (Optimum, {}),
+    (BestReturn, {}),
+    (Reference, {}),
+)
 
-#: Policies that read the true episode through ``bind_episode`` rather than observations alone.
-ORACLES = ("optimum", "best-return", "reference")
+
+def registered_name(cls: type, options: Mapping[str, Any]) -> str:
+    """The name a class registers under: its ``name``, or its variant's (``variant_names``)."""
+    variants = getattr(cls, "variant_names", None)
+    return variants[options["variant"]] if variants and "variant" in options else cls.name
+
+
+#: name -> (class, options), keyed by each class's own name.
+BASELINES: dict[str, tuple[type, dict[str, Any]]] = {registered_name(cls, opts): (cls, opts)
+                                                      for cls, opts in REGISTERED}
+
+#: The oracles: policies that read the true episode through ``bind_episode`` rather than
+#: observations alone (the yardsticks of the gaps).
+ORACLES = tuple(name for name, (cls, _opts) in BASELINES.items() if callable(getattr(cls, "bind_episode", None)))
 
 
 def make(name: str, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any) -> Controller:
@@ -88,6 +99,6 @@ def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, orac
     return names
 
 
-__all__ = ["BASELINES", "ORACLES", "make", "applicable", "Controller", "EnvInfo", "describe_env",
+__all__ = ["BASELINES", "ORACLES", "REGISTERED", "registered_name", "make", "applicable", "Controller", "EnvInfo", "describe_env",
            "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback", "OpenLoop", "Optimum", "BestReturn",
            "MPC", "Reference"]

@@ -17,6 +17,8 @@ from .base import Controller, describe_env, holding_torque
 from .linear_model import constant_speed_steps, full_scales, linearize_full_steps, output_row
 
 OPTIONS = ("horizon", "weights", "nominal_params", "start_iterations", "episode_end")
+#: The reward terms the QP models (:mod:`baselines._mpc_qp`).
+MODELLED_TERMS = ("vibration", "tracking", "effort", "rate")
 EXTRA_HINT = 'pip install -e ".[mpc]"'
 
 
@@ -310,7 +312,11 @@ def _positive_int(name: str, value) -> int:
 
 
 def _weights(value, env_weights: Mapping[str, float]) -> dict[str, float]:
-    weights = dict(env_weights)
+    unmodelled = sorted(k for k, w in env_weights.items() if k not in MODELLED_TERMS and w != 0)
+    if unmodelled:
+        raise ValueError(f"reward_weights: the MPC does not model the term(s) {unmodelled}; it plans on "
+                         f"{list(MODELLED_TERMS)}: set their weights to 0 or model them in baselines/_mpc_qp.py")
+    weights = {k: w for k, w in env_weights.items() if k in MODELLED_TERMS}
     if value is None:
         return weights
     if not isinstance(value, Mapping):

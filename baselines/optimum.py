@@ -157,6 +157,10 @@ class StepCost:
 
         u = env.unwrapped
         weights = u.config["reward_weights"]
+        unmodelled = sorted(k for k, w in weights.items() if k not in ("vibration", "effort", "rate") and w != 0)
+        if unmodelled:
+            raise ValueError(f"reward_weights: the best return models the terms vibration, effort and rate, not "
+                             f"{unmodelled}: set their weights to 0 or add them to StepCost")
         return cls(vibration=weights["vibration"], effort=weights["effort"], rate=weights["rate"],
                    w_scale=W_SCALE_PER_LENGTH * u.params.l)
 

@@ -49,6 +49,8 @@ class SlidingMode(Controller):
     """
 
     name = "smc"
+    #: The registered name of each variant.
+    variant_names = {"sign": "smc-sign", "equivalent": "smc-eq", "boundary_layer": "smc-bl"}
     supports = (True,)
     slots = ("reached", "s_prev")
 
@@ -58,7 +60,7 @@ class SlidingMode(Controller):
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         self.variant = variant
-        self.name = {"sign": "smc-sign", "equivalent": "smc-eq", "boundary_layer": "smc-bl"}[variant]
+        self.name = self.variant_names[variant]
         self.lam = check_gain("lam", lam, positive=True)
         self.eta = check_gain("eta", eta, positive=True)
         self.hold_compensation = bool(hold_compensation)
