@@ -195,7 +195,10 @@ def resolve_config(algo: str, env_id: str, config_file: str | Path | None = None
 
 
 def _policy_class(algo_class: type, cfg: dict, origin: dict) -> type:
-    policy = cfg.get("hyperparams", {}).get("policy")
+    hyper = cfg.get("hyperparams")
+    if not isinstance(hyper, dict):
+        raise ConfigError(f"{origin.get('hyperparams', 'config')}: hyperparams must be a JSON object, got {hyper!r}")
+    policy = hyper.get("policy")
     if policy not in algo_class.policy_aliases:
         raise ConfigError(f"{origin.get('hyperparams.policy', 'config')}: hyperparams.policy must be one of "
                           f"{sorted(algo_class.policy_aliases)}, got {policy!r}")
