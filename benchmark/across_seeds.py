@@ -137,9 +137,7 @@ def profiles(groups: Sequence[SeedGroup], baselines: Sequence[E.Evaluation], out
     for env in dict.fromkeys(task_id(g.env_id) for g in groups):
         matrices = {g.name: stats.score_matrix(g.evaluations, "rms_w_mm") for g in groups if task_id(g.env_id) == env}
         matrices.update({ev.name: stats.score_matrix([ev], "rms_w_mm") for ev in baselines
-                         if task_id(ev.env_id) == env and not ev.ideal and ev.name in ("optimum", "best-return",
-                                                                                       "reference", "mpc", "pi-dvf",
-                                                                                       "fl", "open-loop")})
+                         if task_id(ev.env_id) == env and not ev.ideal})
         taus = stats.tau_grid(list(matrices.values()))
         curves = {name: stats.performance_profile(m, taus, higher_is_better=False) for name, m in matrices.items()}
         paths.append(stats.plot_performance_profiles(curves, out / f"performance_profile_{env}.png",
@@ -162,6 +160,6 @@ def write(groups: Sequence[SeedGroup], baselines: Sequence[E.Evaluation], out: P
         writer.writerows(table_rows)
     per_seed = {g.name: {"median_seed": g.median.name,
                          "runs": {run.name: ev.summary() for run, ev in zip(g.runs, g.evaluations)}} for g in groups}
-    (out / "seeds.json").write_text(json.dumps(E._jsonable({"rows": table_rows, "per_seed": per_seed}), indent=2))
+    (out / "seeds.json").write_text(json.dumps(E.jsonable({"rows": table_rows, "per_seed": per_seed}), indent=2))
     profiles(groups, baselines, out)
     return text

@@ -38,7 +38,7 @@ from pathlib import Path
 
 from agents.policy import shipped_agents
 
-from .evaluate import ENV_IDS, _json_arg, add_protocol_args, hidden_floors, is_agent_spec, load_policy, short_id
+from .evaluate import ENV_IDS, add_protocol_args, hidden_floors, is_agent_spec, json_arg, load_policy, short_id
 
 
 def _agent_meta(spec: str) -> dict:
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     from slidercrank_env import evaluation as E
 
     actuators = ["real", "ideal"] if args.actuators == "both" else [args.actuators]
-    jobs = plan(args.policies, list(args.envs), actuators, _json_arg(args.env_kwargs, "--env-kwargs"))
+    jobs = plan(args.policies, list(args.envs), actuators, json_arg(args.env_kwargs, "--env-kwargs"))
     seeds = E.default_seeds(args.episodes, args.seed_start)
     progress = not args.no_progress
     bar = None

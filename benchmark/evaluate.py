@@ -91,7 +91,7 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
     return baselines.make(spec, env_id, kwargs, **dict(options or {})), spec, env_id, kwargs
 
 
-def _json_arg(text: str | None, name: str) -> dict:
+def json_arg(text: str | None, name: str) -> dict:
     if not text:
         return {}
     try:
@@ -140,11 +140,11 @@ def run(args: argparse.Namespace) -> int:
 
     from . import reporting as R
 
-    env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
+    env_kwargs = json_arg(args.env_kwargs, "--env-kwargs")
     if args.ideal_actuators:
         env_kwargs["ideal_actuators"] = True
     policy, name, env_id, env_kwargs = load_policy(args.policy, args.env, env_kwargs,
-                                                   _json_arg(args.options, "--options"))
+                                                   json_arg(args.options, "--options"))
     seeds = E.default_seeds(args.episodes, args.seed_start)
     ev = E.evaluate(policy, env_id, env_kwargs, seeds=seeds, name=name, progress=not args.no_progress)
     if not args.no_gap:

@@ -59,7 +59,6 @@ import numpy as np
 
 from slidercrank_env.envs.config import (
     CONSTANT_SPEED,
-    TASK_IDS,
     W_FAIL_PER_LENGTH,
     W_SCALE_PER_LENGTH,
     env_config,
@@ -67,8 +66,8 @@ from slidercrank_env.envs.config import (
     task_id,
 )
 
-from .evaluate import _json_arg
-from .policy_sets import PolicyEntry, batched, select, task_kwargs
+from .evaluate import json_arg
+from .policy_sets import PolicyEntry, add_sweep_args, batched, select, task_kwargs
 
 OPEN_LOOP_REFERENCE = "open-loop (rod)"
 OPTIMUM_REFERENCE = "periodic optimum"
@@ -453,35 +452,27 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
 
 # ----- CLI -----------------------------------------------------------------------------------
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
-                        help="baseline names and/or agent folders (a run folder, or a folder of seed runs: its "
-                             "median seed); default: every applicable baseline and the shipped agents of the task")
-    parser.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
-                        help="leave these out of the policies (names as shown, e.g. mpc)")
-    parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
-                        help=f"env id (default {CONSTANT_SPEED}; on SliderCrank-v0 the x-axis is the reference speed)")
+    add_sweep_args(parser, "results/frequency_response",
+                   'task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\' (omega_ref is the grid); on '
+                   'SliderCrank-v0 the x-axis is the reference speed')
     parser.add_argument("--speeds", default=None, metavar="LO:HI:STEP",
                         help="Omega grid, LO:HI:STEP or a comma list (default 0.1-1.1 by 0.05, by 0.01 over "
                              "0.40-0.60 and 0.88-1.10)")
-    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
-                        help='task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\' (omega_ref is the grid)')
     parser.add_argument("--settle-decays", type=float, default=SteadyState.settle_decays,
                         help="settling time in rod time constants 1/(zeta omega_1) (default 5)")
     parser.add_argument("--window", type=float, default=SteadyState.min_window_s,
                         help="shortest measurement window [s], rounded up to whole crank periods (default 4)")
     parser.add_argument("--optimum-step", type=float, default=0.05, metavar="STEP",
-                        help="the periodic optimum (a large least-squares problem per speed) at the grid speeds "
-                             "that are multiples of STEP (default 0.05; 0: every speed)")
-    parser.add_argument("--no-references", action="store_true", help="skip the open-loop and optimum curves")
-    parser.add_argument("--out", type=Path, default=Path("results/frequency_response"),
-                        help="output folder (default results/frequency_response)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+                        help="the periodic RMS floor and best return (a large least-squares problem per speed) at "
+                             "the grid speeds that are multiples of STEP (default 0.05; 0: every speed)")
+    parser.add_argument("--no-references", action="store_true",
+                        help="skip the open-loop, RMS-floor and best-return curves")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the sub-command (bad input raises ValueError; the CLI reports it with status 2)."""
     env_id = task_id(args.env)
-    env_kwargs = _json_arg(args.env_kwargs, "--env-kwargs")
+    env_kwargs = json_arg(args.env_kwargs, "--env-kwargs")
     ratios = default_speeds() if args.speeds is None else parse_speeds(args.speeds)
     protocol = SteadyState(settle_decays=args.settle_decays, min_window_s=args.window)
     entries, notices = select(args.policies, env_id, env_kwargs, oracles="never", exclude=args.exclude)

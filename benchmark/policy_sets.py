@@ -30,6 +30,22 @@ from .evaluate import EPISODE_GROUPS, is_agent_spec
 DISTRIBUTION_KEYS = tuple(key for group in EPISODE_GROUPS for key in group)
 
 
+def add_sweep_args(parser, out: str, env_kwargs_help: str) -> None:
+    """The options ``slidercrank frequency-response`` and ``slidercrank robustness`` share."""
+    from slidercrank_env.envs.config import CONSTANT_SPEED, TASK_IDS
+
+    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
+                        help="baseline names and/or agent folders (a run folder, or a folder of seed runs: its "
+                             "median seed); default: every applicable baseline and the shipped agents of the task")
+    parser.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
+                        help="leave these out of the policies (names as shown, e.g. mpc)")
+    parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
+                        help=f"env id (default {CONSTANT_SPEED})")
+    parser.add_argument("--env-kwargs", default=None, metavar="JSON", help=env_kwargs_help)
+    parser.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default {out})")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def task_kwargs(env_kwargs: dict | None) -> dict:
     """``env_kwargs`` without the :data:`DISTRIBUTION_KEYS`."""
     return {k: v for k, v in dict(env_kwargs or {}).items() if k not in DISTRIBUTION_KEYS}

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from slidercrank_env.envs.config import task_id
-from slidercrank_env.evaluation import METRICS, Evaluation, _jsonable
+from slidercrank_env.evaluation import METRICS, Evaluation, jsonable
 
 
 def _fmt(mean: float, ci: float) -> str:
@@ -118,7 +118,7 @@ def write_csv(evaluations: Sequence[Evaluation], path: str | Path, per_episode: 
 def write_json(evaluations: Sequence[Evaluation], path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
     path = Path(path)
     data = {**dict(extra or {}), "evaluations": [ev.to_dict() for ev in evaluations]}
-    path.write_text(json.dumps(_jsonable(data), indent=2))
+    path.write_text(json.dumps(jsonable(data), indent=2))
     return path
 
 

@@ -54,10 +54,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slidercrank_env.envs.config import CONSTANT_SPEED, TASK_IDS, task_id
+from slidercrank_env.envs.config import CONSTANT_SPEED, task_id
 
-from .evaluate import _json_arg
-from .policy_sets import PolicyEntry, select, task_kwargs
+from .evaluate import json_arg
+from .policy_sets import PolicyEntry, add_sweep_args, select, task_kwargs
 
 PERTURBED = ("EI", "m_s", "zeta", "free_strain_per_volt", "c_theta")
 FACTORS = (0.7, 0.8, 0.9, 1.1, 1.2, 1.3)
@@ -347,13 +347,7 @@ def regret_heatmap(results: list[PolicyResult], path: Path, env_id: str) -> Path
 
 # ----- CLI -----------------------------------------------------------------------------------
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policies", nargs="+", default=None, metavar="SPEC",
-                        help="baseline names and/or agent folders (a run, or a folder of seed runs: its median "
-                             "seed); default: every applicable baseline and the shipped agents of the task")
-    parser.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
-                        help="leave these out of the policies (names as shown, e.g. mpc)")
-    parser.add_argument("--env", default=CONSTANT_SPEED, choices=TASK_IDS, metavar="ID",
-                        help=f"env id (default {CONSTANT_SPEED})")
+    add_sweep_args(parser, "results/robustness", 'task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\'')
     parser.add_argument("--omega-ref", type=float, default=0.4,
                         help="reference speed in units of the NOMINAL omega_1 (default 0.4)")
     parser.add_argument("--params", nargs="+", default=list(PERTURBED), metavar="FIELD",
@@ -367,11 +361,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-corners", action="store_true", help="leave out the joint corners")
     parser.add_argument("--episodes", type=int, default=3, help="episodes per condition (default 3)")
     parser.add_argument("--seed-start", type=int, default=1000, help="first seed (default 1000)")
-    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
-                        help='task kwargs for the baselines, e.g. \'{"ideal_actuators": true}\'')
-    parser.add_argument("--out", type=Path, default=Path("results/robustness"),
-                        help="output folder (default results/robustness)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -384,10 +373,10 @@ def run(args: argparse.Namespace) -> int:
     grid = default_grid(tuple(args.params), tuple(args.factors), tuple(args.noise), tuple(args.delays),
                         not args.no_corners)
     seeds = E.default_seeds(args.episodes, args.seed_start)
-    entries, notices = select(args.policies, env_id, task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")),
+    entries, notices = select(args.policies, env_id, task_kwargs(json_arg(args.env_kwargs, "--env-kwargs")),
                               oracles="explicit", exclude=args.exclude)
     results = []
-    base = {**task_kwargs(_json_arg(args.env_kwargs, "--env-kwargs")), "omega_ref": float(args.omega_ref)}
+    base = {**task_kwargs(json_arg(args.env_kwargs, "--env-kwargs")), "omega_ref": float(args.omega_ref)}
     with tqdm(total=(len(entries) + 1) * len(grid), desc="robustness", unit="plant", disable=args.no_progress,
               mininterval=1.0) as bar:
         bar.set_postfix_str(f"floor: {FLOOR[env_id]}")

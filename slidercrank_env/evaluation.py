@@ -237,7 +237,7 @@ def evaluate(policy, env_id: str, env_kwargs: Mapping[str, Any] | None = None, *
         env.close()
     metrics = [episode_metrics(tr, scale) for tr in trajectories]
     return Evaluation(name=name, env_id=env_id, env_kwargs=kwargs, seeds=seeds, trajectories=trajectories,
-                      metrics=metrics, config=_jsonable(config))
+                      metrics=metrics, config=jsonable(config))
 
 
 def rollout(policy, env, seed: int, deterministic: bool = True) -> Trajectory:
@@ -393,13 +393,13 @@ def gap_pct(value: float, best: float, higher_is_better: bool) -> float:
     return 100.0 * shortfall / abs(best)
 
 
-def _jsonable(obj):
+def jsonable(obj):
     if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, (np.floating, float)):
         return None if not math.isfinite(float(obj)) else float(obj)
     if isinstance(obj, (np.integer,)):
