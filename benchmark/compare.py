@@ -18,7 +18,8 @@ row gets the decision cost ``decision_us`` (mean wall time of a ``predict`` call
 are sorted by return within each table. A baseline whose optional solver is missing (``mpc``
 without OSQP) is left out with a notice.
 
-Writes under ``--out``: ``comparison.md`` (command + markdown table), ``comparison.csv``
+Writes under ``--out``: ``comparison.md`` (command + markdown table), ``headline.md`` (one
+compact table of every policy with the real actuators: the README's, ``--readme``), ``comparison.csv``
 (means and CI half-widths), ``episodes.csv``, ``comparison.json``, ``comparison_bars.png``
 (bar chart with 95 % CI whiskers) and, per env and actuator setting,
 ``time_histories_<env>_<actuators>.png`` and ``phase_plane_<env>_<actuators>.png``
@@ -99,6 +100,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actuators", choices=("real", "ideal", "both"), default="both",
                         help="real limits, the paper's ideal actuators, or both (default both)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
+    parser.add_argument("--readme", type=Path, default=None, metavar="PATH",
+                        help="also write the headline table into this README, between its headline markers")
     add_protocol_args(parser)
 
 
@@ -132,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     floors = hidden_floors(evaluations, seeds, progress)
     E.add_optimality_gaps(evaluations + floors)
-    _write(by_table(evaluations), args.out, seeds)
+    _write(by_table(evaluations), args.out, seeds, args.readme)
     _write_seed_statistics(agent_jobs, evaluations, floors, seeds, args.out, progress)
     return 0
 
@@ -169,7 +172,7 @@ def by_table(evaluations: list) -> list:
     return [ev for evs in groups.values() for ev in sorted(evs, key=shortfall)]
 
 
-def _write(evaluations, out: Path, seeds: list[int]) -> None:
+def _write(evaluations, out: Path, seeds: list[int], readme: Path | None = None) -> None:
 
     from . import reporting as R
 
@@ -183,6 +186,10 @@ def _write(evaluations, out: Path, seeds: list[int]) -> None:
         f"# Comparison\n\nCommand: `{command}`\n\n{len(seeds)} episodes per row (seeds {seeds[0]}..{seeds[-1]}), "
         f"mean ± 95 % confidence half-width (t-distribution). {R.GAP_NOTE}\n\n{headline}\n\n"
         f"## All metrics\n\n{table}\n")
+    headline_table = R.headline_markdown(evaluations)
+    (out / "headline.md").write_text(f"# Headline\n\nCommand: `{command}`\n\n{headline_table}\n")
+    if readme is not None:
+        readme.write_text(R.replace_readme_block(readme.read_text(), headline_table))
     R.write_csv(evaluations, out / "comparison.csv")
     R.write_csv(evaluations, out / "episodes.csv", per_episode=True)
     R.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})
@@ -193,7 +200,7 @@ def _write(evaluations, out: Path, seeds: list[int]) -> None:
     for (env, act), evs in groups.items():
         R.plot_time_histories(evs, out / f"time_histories_{env}_{act}.png", title=f"{env}, {act} actuators")
         R.plot_phase_plane(evs, out / f"phase_plane_{env}_{act}.png")
-    print(f"\nwrote {out}/: comparison.md comparison.csv episodes.csv comparison.json comparison_bars.png "
+    print(f"\nwrote {out}/: comparison.md headline.md comparison.csv episodes.csv comparison.json comparison_bars.png "
           f"and {len(groups)} time-history / phase-plane figures")
 
 

@@ -72,6 +72,38 @@ GAP_NOTE = ("Return gap (return_gap_pct): % below the best return on the same ep
             "predict call (an oracle's includes its planning).")
 
 
+#: The README's headline columns: (label, metric, digits).
+HEADLINE_COLUMNS = (("return", "return", 1), ("return gap [%]", "return_gap_pct", 2), ("RMS w(l/2) [mm]", "rms_w_mm", 2),
+                    ("speed error [%]", "speed_err_pct", 2), ("failed", "failed", 2))
+#: Markers of the generated block in a README (``slidercrank compare --readme``).
+README_MARKERS = ("<!-- headline table: written by slidercrank compare, do not edit -->", "<!-- end of headline table -->")
+
+
+def headline_markdown(evaluations: Sequence[Evaluation]) -> str:
+    """One compact table of every policy with the real actuators, by task, best return first."""
+    head = ["task", "policy"] + [label for label, _metric, _digits in HEADLINE_COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    real = [ev for ev in evaluations if not ev.ideal]
+    for env in dict.fromkeys(task_id(ev.env_id) for ev in real):
+        rows = summary_rows([ev for ev in real if task_id(ev.env_id) == env], [m for _l, m, _d in HEADLINE_COLUMNS])
+        for row in sorted(rows, key=lambda r: -r["return"] if np.isfinite(r["return"]) else np.inf):
+            cells = [env, f"`{row['policy']}`"]
+            for _label, metric, digits in HEADLINE_COLUMNS:
+                value = row[metric]
+                cells.append("n/a" if not np.isfinite(value) else f"{value:.{digits}f}")
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def replace_readme_block(readme: str, table: str) -> str:
+    """``readme`` with the text between :data:`README_MARKERS` replaced by ``table``."""
+    start, end = README_MARKERS
+    if readme.count(start) != 1 or readme.count(end) != 1:
+        raise ValueError(f"readme: needs one {start!r} line and one {end!r} line")
+    head, rest = readme.split(start, 1)
+    return f"{head}{start}\n{table}\n{end}{rest.split(end, 1)[1]}"
+
+
 def headline_tables(evaluations: Sequence[Evaluation], metrics: Sequence[str] = HEADLINE_METRICS) -> str:
     """One markdown table per (env, actuators), in order of appearance: policy and the
     ``metrics`` (mean ± 95 % CI)."""

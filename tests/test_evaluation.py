@@ -314,8 +314,13 @@ def test_compare_shows_the_yardsticks_and_both_gaps(tmp_path):
     from benchmark import compare
 
     out = tmp_path / "cmp"
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{R.README_MARKERS[0]}\nold table\n{R.README_MARKERS[1]}\nrest\n")
     assert compare.main(["--policies", "open-loop", "optimum", "best-return", "--envs", CS, "--actuators", "real",
-                         "--episodes", "2", "--out", str(out), "--no-progress"]) == 0
+                         "--episodes", "2", "--out", str(out), "--no-progress", "--readme", str(readme)]) == 0
+    table = (out / "headline.md").read_text().split("\n\n", 2)[2].strip()
+    assert readme.read_text() == f"intro\n{R.README_MARKERS[0]}\n{table}\n{R.README_MARKERS[1]}\nrest\n"
+    assert [line.split(" | ")[1] for line in table.splitlines()[2:]] == ["`best-return`", "`optimum`", "`open-loop`"]
     rows = {r["policy"]: r for r in csv.DictReader(open(out / "comparison.csv"))}
     assert list(rows) == ["best-return", "optimum", "open-loop"]  # best return first
     assert float(rows["optimum"]["rms_gap_pct"]) == 0.0 and float(rows["best-return"]["return_gap_pct"]) == 0.0
