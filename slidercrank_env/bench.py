@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -41,6 +42,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
     parser.add_argument("--plot", metavar="PATH", default=None,
                         help="also save a bar chart of the ratios against the targets (PNG or SVG)")
+    parser.add_argument("--cold-start", action="store_true",
+                        help="also time the first start in fresh processes: an empty numba cache (the first use on "
+                             "a machine) and a warm one")
+    parser.add_argument("--markdown", metavar="PATH", default=None,
+                        help="also write the results as a markdown page (e.g. docs/performance.md)")
 
 
 def _single_case(env_id: str, n_steps: int, seed: int) -> Callable[[], float]:
@@ -202,6 +208,60 @@ def plot(rows: list[dict], path: str) -> None:
     plt.close(fig)
 
 
+#: What a fresh process times: the import, then the first single env, then the first vector env.
+_FIRST_START = """
+import time
+t0 = time.perf_counter()
+import gymnasium as gym, numpy as np, slidercrank_env
+t1 = time.perf_counter()
+env = gym.make("SliderCrank-v0"); env.reset(seed=0); env.step(np.zeros(2, dtype=np.float32))
+t2 = time.perf_counter()
+venv = gym.make_vec("SliderCrank-v0", num_envs=8, vectorization_mode="vector_entry_point")
+venv.reset(seed=0); venv.step(np.zeros((8, 2), dtype=np.float32))
+t3 = time.perf_counter()
+print(t1 - t0, t2 - t0, t3 - t2)
+"""
+
+
+def first_start(cold: bool) -> dict:
+    """Seconds of a fresh process: ``import`` alone, ``import`` to the first single-env step,
+    and the first vector-env step after it; ``cold``: with an empty numba cache."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, **({"NUMBA_CACHE_DIR": cache} if cold else {})}
+        out = subprocess.run([sys.executable, "-c", _FIRST_START], capture_output=True, text=True, env=env,
+                             check=True, timeout=900).stdout.split()
+    return dict(zip(("import_s", "single_s", "vector_after_s"), (float(x) for x in out)))
+
+
+def markdown(rows: list[dict], starts: dict | None, command: str) -> str:
+    """The bench as a markdown page: the machine, the command, the table, the first starts."""
+    lines = ["# Performance", "", f"Command: `{command}` (written by it).", "",
+             f"Machine: {platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs.", "",
+             "Ratio = the reference's time per (batch) step / ours: above 1 we are faster. All cases run in one "
+             "process, round-robin, medians over the repeats.", "",
+             "| case | µs per (batch) step | env-steps/s | reference | reference µs | ratio | target |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        target = "" if r["target"] is None else f"≥ {r['target']:g}×"
+        lines.append(f"| {r['case']} | {r['us_per_step']:.2f} | {r['env_steps_per_s']:.3g} | {r['reference']} | "
+                     f"{r['reference_us_per_step']:.2f} | {r['ratio']:.2f}× | {target} |")
+    if starts:
+        lines += ["", "## First start", "",
+                  "A fresh process: `import slidercrank_env`, then `gym.make` + reset + step of SliderCrank-v0, then "
+                  "the first native vector env (N = 8). Cold: an empty numba cache, the first use on a machine "
+                  "(`python -m slidercrank_env.precompile` pays it once); warm: the kernels loaded from the cache.",
+                  "", "| start | import [s] | to the first single step [s] | first vector step after it [s] |",
+                  "|---|---|---|---|"]
+        for name, t in starts.items():
+            lines.append(f"| {name} | {t['import_s']:.2f} | {t['single_s']:.2f} | {t['vector_after_s']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def run(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.single_steps < 1 or args.vector_env_steps < 1 or args.solve_ivp_steps < 1:
         raise SystemExit("bench: --repeats and the step counts must be positive")
@@ -213,8 +273,19 @@ def run(args: argparse.Namespace) -> int:
                           "repeats": args.repeats, "rows": rows}, indent=2))
     else:
         print(format_table(rows))
+    starts = {"cold": first_start(True), "warm": first_start(False)} if args.cold_start else None
+    if starts and not args.json:
+        print("\n".join(f"first start, {k}: import {t['import_s']:.2f} s, first single step {t['single_s']:.2f} s, "
+                        f"first vector step {t['vector_after_s']:.2f} s more" for k, t in starts.items()))
     if args.plot:
         plot(rows, args.plot)
         if not args.json:
             print(f"saved {args.plot}")
+    if args.markdown:
+        import sys
+
+        with open(args.markdown, "w") as fh:
+            fh.write(markdown(rows, starts, "slidercrank " + " ".join(sys.argv[1:])))
+        if not args.json:
+            print(f"wrote {args.markdown}")
     return 0

@@ -253,6 +253,11 @@ def test_bench_machinery_smoke(tmp_path):
     assert "ratio" in bench.format_table(rows)
     bench.plot(rows, str(tmp_path / "ratios.png"))
     assert (tmp_path / "ratios.png").stat().st_size > 1000
+    warm = bench.first_start(cold=False)
+    assert 0 < warm["import_s"] < warm["single_s"] and warm["vector_after_s"] > 0
+    page = bench.markdown(rows, {"warm": warm}, "slidercrank bench --markdown docs/performance.md")
+    assert page.startswith("# Performance") and page.count("\n| ") == (1 + len(rows)) + (1 + 1)  # headers + rows
+    assert f"| warm | {warm['import_s']:.2f} |" in page and "`slidercrank bench --markdown" in page
 
 
 @pytest.mark.parametrize("kwargs", VARIANTS[1:])
