@@ -467,6 +467,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "the grid speeds that are multiples of STEP (default 0.05; 0: every speed)")
     parser.add_argument("--no-references", action="store_true",
                         help="skip the open-loop, RMS-floor and best-return curves")
+    parser.add_argument("--readme", type=Path, default=None, metavar="PATH",
+                        help="also write the speed-range table into this README, between its speed-range markers")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -487,6 +489,18 @@ def run(args: argparse.Namespace) -> int:
         add_gaps(curves, env_id)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     paths = write_outputs(curves, env_id, env_kwargs, ratios, protocol, args.out, notices, command)
+    table = speed_range_markdown(curves)
+    if table:
+        (args.out / "speed_range.md").write_text(
+            f"# Over the speed range Ω ∈ [{SPEED_RANGE[0]:g}, {SPEED_RANGE[1]:g}]\n\nCommand: `{command}`\n\n"
+            "Steady-state return gaps to the periodic best return at each speed of the grid where it was computed; "
+            f"where the best return per episode is above {SMALL_RETURN:g} the shortfall is given in absolute return "
+            f"instead.\n\n{table}\n")
+        paths.append(args.out / "speed_range.md")
+        if args.readme is not None:
+            from .reporting import replace_readme_block
+
+            args.readme.write_text(replace_readme_block(args.readme.read_text(), table, "speed range"))
     for notice in notices:
         print(f"notice: {notice}")
     print(summary_text(curves))
@@ -526,6 +540,42 @@ def sweep_entries(entries: list[PolicyEntry], env_id: str, ratios: np.ndarray, p
             bar.refresh()
             curves.append(curve)
     return curves
+
+
+#: The speed range of the generalists' training (and of the README's speed-range table), in omega_1.
+SPEED_RANGE = (0.1, 0.45)
+#: Below this best steady-state return the gap is read in %, above it in absolute return.
+SMALL_RETURN = -3.0
+
+
+def speed_range_markdown(curves: list[Curve], lo: float = SPEED_RANGE[0], hi: float = SPEED_RANGE[1]) -> str:
+    """Per policy over the speeds in [lo, hi] where the periodic best return was computed:
+    its mean and worst return gap [%] where the best return is below :data:`SMALL_RETURN`,
+    its worst shortfall in absolute return where it is above, and its failed speeds."""
+    best = next((c for c in curves if c.name == BEST_RETURN_REFERENCE), None)
+    if best is None:
+        return ""
+    inside = (best.omega_ratio >= lo - 1e-9) & (best.omega_ratio <= hi + 1e-9) & np.isfinite(best.return_per_episode)
+    speeds = dict(zip(np.round(best.omega_ratio[inside], 6), best.return_per_episode[inside]))
+    lines = [f"| policy | mean return gap [%] | worst return gap [%] (at Ω) | worst shortfall where R* > {SMALL_RETURN:g} "
+             f"| failed speeds |", "|---|---|---|---|---|"]
+    rows = []
+    for c in curves:
+        if c.kind == "reference":
+            continue
+        at = [i for i, om in enumerate(np.round(c.omega_ratio, 6)) if om in speeds]
+        large = [i for i in at if speeds[round(float(c.omega_ratio[i]), 6)] <= SMALL_RETURN]
+        small = [i for i in at if i not in large]
+        gaps = c.return_gap_pct[large] if c.return_gap_pct is not None else np.array([])
+        worst = int(np.nanargmax(gaps)) if np.isfinite(gaps).any() else None
+        shortfall = [speeds[round(float(c.omega_ratio[i]), 6)] - c.return_per_episode[i] for i in small]
+        rows.append((float(np.nanmean(gaps)) if np.isfinite(gaps).any() else np.inf, c.name,
+                     f"{np.nanmean(gaps):.2f}" if worst is not None else "n/a",
+                     f"{gaps[worst]:.2f} ({c.omega_ratio[large[worst]]:g})" if worst is not None else "n/a",
+                     f"{max(shortfall):.3f}" if shortfall else "n/a", str(int(c.failed[at].sum()))))
+    for _key, *cells in sorted(rows):
+        lines.append("| `" + cells[0] + "` | " + " | ".join(cells[1:]) + " |")
+    return "\n".join(lines)
 
 
 def summary_text(curves: list[Curve]) -> str:

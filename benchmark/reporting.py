@@ -75,8 +75,13 @@ GAP_NOTE = ("Return gap (return_gap_pct): % below the best return on the same ep
 #: The README's headline columns: (label, metric, digits).
 HEADLINE_COLUMNS = (("return", "return", 1), ("return gap [%]", "return_gap_pct", 2), ("RMS w(l/2) [mm]", "rms_w_mm", 2),
                     ("speed error [%]", "speed_err_pct", 2), ("failed", "failed", 2))
-#: Markers of the generated block in a README (``slidercrank compare --readme``).
-README_MARKERS = ("<!-- headline table: written by slidercrank compare, do not edit -->", "<!-- end of headline table -->")
+def readme_markers(block: str) -> tuple[str, str]:
+    """The lines around a generated block of a README (``slidercrank compare --readme``, ...).
+
+    >>> readme_markers("headline")[0]
+    '<!-- headline table: written by a slidercrank command, do not edit -->'
+    """
+    return f"<!-- {block} table: written by a slidercrank command, do not edit -->", f"<!-- end of {block} table -->"
 
 
 def headline_markdown(evaluations: Sequence[Evaluation]) -> str:
@@ -95,9 +100,9 @@ def headline_markdown(evaluations: Sequence[Evaluation]) -> str:
     return "\n".join(lines)
 
 
-def replace_readme_block(readme: str, table: str) -> str:
-    """``readme`` with the text between :data:`README_MARKERS` replaced by ``table``."""
-    start, end = README_MARKERS
+def replace_readme_block(readme: str, table: str, block: str = "headline") -> str:
+    """``readme`` with the text between the markers of ``block`` replaced by ``table``."""
+    start, end = readme_markers(block)
     if readme.count(start) != 1 or readme.count(end) != 1:
         raise ValueError(f"readme: needs one {start!r} line and one {end!r} line")
     head, rest = readme.split(start, 1)

@@ -315,11 +315,12 @@ def test_compare_shows_the_yardsticks_and_both_gaps(tmp_path):
 
     out = tmp_path / "cmp"
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{R.README_MARKERS[0]}\nold table\n{R.README_MARKERS[1]}\nrest\n")
+    start, end = R.readme_markers("headline")
+    readme.write_text(f"intro\n{start}\nold table\n{end}\nrest\n")
     assert compare.main(["--policies", "open-loop", "optimum", "best-return", "--envs", CS, "--actuators", "real",
                          "--episodes", "2", "--out", str(out), "--no-progress", "--readme", str(readme)]) == 0
     table = (out / "headline.md").read_text().split("\n\n", 2)[2].strip()
-    assert readme.read_text() == f"intro\n{R.README_MARKERS[0]}\n{table}\n{R.README_MARKERS[1]}\nrest\n"
+    assert readme.read_text() == f"intro\n{start}\n{table}\n{end}\nrest\n"
     assert [line.split(" | ")[1] for line in table.splitlines()[2:]] == ["`best-return`", "`optimum`", "`open-loop`"]
     rows = {r["policy"]: r for r in csv.DictReader(open(out / "comparison.csv"))}
     assert list(rows) == ["best-return", "optimum", "open-loop"]  # best return first

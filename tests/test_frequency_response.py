@@ -55,6 +55,8 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     fl = by[("fl", 0.25)]
     assert fl["failed"] == "0" and float(fl["return_gap_pct"]) > 0 and float(fl["rms_gap_pct"]) > 0
     assert by[("fl", 0.4)]["return_gap_pct"] == "nan"
+    table = (out / "speed_range.md").read_text()
+    assert "| `fl` |" in table and "| `open-loop` |" in table and F.BEST_RETURN_REFERENCE not in table.split("\n\n")[-1]
     assert float(fl["return_gap_pct"]) == pytest.approx(
         100 * (float(best["return_per_episode"]) - float(fl["return_per_episode"]))
         / abs(float(best["return_per_episode"])), rel=1e-9)
