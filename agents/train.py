@@ -656,6 +656,15 @@ def _build_model(cfg: dict, train_env, point: ResumePoint, seed: int, random_sta
     return model
 
 
+def _prepare_run_dir(run_dir: Path, cfg: dict, point: ResumePoint, command: str, resume: bool) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if point.checkpoint is None:
+        _clear_outputs(run_dir)
+    (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
+    with open(run_dir / "command.txt", "a" if resume else "w") as fh:
+        fh.write(command + "\n")
+
+
 def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps: int | None = None,
           n_envs: int | None = None, config_file: str | Path | None = None, torch_threads: int = 1,
           quiet: bool = False, command: str | None = None, overrides: dict | None = None,
@@ -678,14 +687,8 @@ def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps:
 
     torch.set_num_threads(int(torch_threads))
     set_random_seed(seed)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        _clear_outputs(run_dir)
+    _prepare_run_dir(run_dir, cfg, point, command or shlex.join(sys.argv), resume)
     logger = _tensorboard_logger(run_dir)
-    (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
-    with open(run_dir / "command.txt", "a" if resume else "w") as fh:
-        fh.write((command or shlex.join(sys.argv)) + "\n")
-
     train_env, eval_env, random_state = _envs(cfg, seed, point)
     model = _build_model(cfg, train_env, point, seed, random_state)
     model.set_logger(logger)
