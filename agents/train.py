@@ -375,6 +375,7 @@ def save_checkpoint(model, folder: Path, eval_env=None) -> Checkpoint:
     moves.append((partial / "model.zip", point.path(extension="zip")))
     for source, target in moves:
         os.replace(source, target)
+    partial.rmdir()
     for old in folder.glob("model_replay_buffer_*_steps.pkl"):
         if old != point.path("replay_buffer_"):
             old.unlink()

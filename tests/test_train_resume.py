@@ -162,3 +162,21 @@ def test_tensorboard_events_hold_eval_returns_and_steps_per_second(uninterrupted
     assert {"eval/mean_reward", "time/steps_per_s", "train/loss"} <= set(tags)
     assert [e.step for e in events.Scalars("eval/mean_reward")] == GRID
     assert all(e.value > 0 for e in events.Scalars("time/steps_per_s"))
+
+
+@pytest.mark.parametrize("vec_env, residual", [("dummy", None), ("native", {"base": "pi-dvf"}), ("dummy", {"base": "fl"})],
+                         ids=["dummy", "native-residual", "dummy-residual"])
+def test_resume_is_exact_for_gym_envs_and_residual_agents(tmp_path, vec_env, residual):
+    tiny = {**TINY, "vec_env": vec_env, "checkpoint_freq": 256}
+    kwargs = {"seed": 1, "timesteps": 1024, "overrides": tiny, "residual": residual, "quiet": True}
+    reference = train("ppo", "SliderCrank-v0", tmp_path / "reference", **kwargs)
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    for path in [out / "meta.json", out / "model.zip", *(out / "checkpoints").glob("model_*768_steps.*")]:
+        path.unlink()  # as if killed after the checkpoint at step 512
+    train("ppo", "SliderCrank-v0", out, resume=True, **kwargs)
+    assert json.loads((out / "meta.json").read_text())["resumed_from_step"] == 512
+    np.testing.assert_array_equal(_evaluations(out)[1], _evaluations(reference)[1])
+    policy = (lambda run: load_agent(run).agent) if residual else load_agent
+    ours, theirs = (policy(run).model.policy.parameters() for run in (out, reference))
+    assert all(np.array_equal(a.detach().numpy(), b.detach().numpy()) for a, b in zip(ours, theirs))
