@@ -23,6 +23,7 @@ COMMANDS = {
                            "steady-state RMS / peak w(l/2) of every policy against the crank speed"),
     "robustness": ("benchmark.robustness", "every policy on a grid of perturbed plants, sensor noise and delays"),
     "sweep": ("benchmark.sweep", "a grid of trainings (algorithms x tasks x options x seeds) as Ray Tune trials"),
+    "tune": ("benchmark.tune", "hyperparameter search on Ray Tune (Optuna TPE, ASHA early stopping) from a spec file"),
 }
 
 
