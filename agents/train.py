@@ -669,12 +669,13 @@ def _prepare_run_dir(run_dir: Path, cfg: dict, point: ResumePoint, command: str,
 def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps: int | None = None,
           n_envs: int | None = None, config_file: str | Path | None = None, torch_threads: int = 1,
           quiet: bool = False, command: str | None = None, overrides: dict | None = None,
-          residual: dict | None = None, resume: bool = False) -> Path:
+          residual: dict | None = None, resume: bool = False, callback=None) -> Path:
     """Train one agent (or with ``resume`` continue the run in ``out_dir``); returns the run folder.
 
     ``overrides`` (config data, merged over ``config_file``) comes before ``timesteps`` and
     ``n_envs``, which win. ``residual`` (a :class:`~agents.residual.ResidualSpec` dict, e.g.
     ``{"base": "fl", "scale": 0.5}``) trains a residual agent on top of that baseline.
+    ``callback``: an SB3 callback run beside the trainer's own (e.g. to report or stop early).
     Raises :class:`TrainingInterrupted` after SIGINT / SIGTERM (a checkpoint saved)."""
     cfg = resolve_config(algo, env_id, config_file, _merged_overrides(overrides, residual, timesteps, n_envs))
     cfg["seed"] = int(seed)
@@ -695,6 +696,8 @@ def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps:
     model.set_logger(logger)
     with _StopRequest() as stop:
         callbacks, checkpoints = _callbacks(cfg, run_dir, eval_env, point.steps, stop, quiet)
+        if callback is not None:
+            callbacks.callbacks.append(callback)
         started = time.perf_counter()
         model.learn(total_timesteps=cfg["total_timesteps"] - point.steps, callback=callbacks,
                     reset_num_timesteps=point.checkpoint is None)

@@ -158,3 +158,15 @@ def test_subproc_vec_env_is_an_option(tmp_path):
     assert meta["vec_env"] == "subproc" and meta["num_timesteps"] == 512
     with np.load(run / "evaluations.npz") as data:
         assert data["timesteps"].tolist() == [256, 512]
+
+
+def test_an_extra_callback_runs_beside_the_trainers_own(tmp_path):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Count(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+    count = Count()
+    train("ppo", CS, tmp_path / "run", timesteps=512, overrides=TINY_PPO, quiet=True, callback=count)
+    assert count.n_calls == 512 // TINY_PPO["n_envs"] and count.num_timesteps == 512
