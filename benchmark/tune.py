@@ -452,10 +452,11 @@ def _live_policy(model, cfg: dict):
 
 def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], metric: str,
                      on_evaluation: Callable[[int, float], None]):
-    """An SB3 callback: tuning evaluations on the step grid (multiples of ``every`` rounded to
-    n_envs) and at the end, appended to ``tuning.json`` (entries past the step a resumed run
-    starts from are dropped: they are redone), each one before the end of the budget handed
-    to ``on_evaluation`` (a report at the budget may end the trial before the run is saved)."""
+    """An SB3 callback: tuning evaluations at the first step at or past each multiple of
+    ``every`` (at or just past ASHA's rungs when they are multiples of it) and at the end,
+    appended to ``tuning.json`` (entries past the step a resumed run starts from are dropped:
+    they are redone); each one before the end of the budget is handed to ``on_evaluation``
+    (a report at the budget may end the trial before the run is saved)."""
     import numpy as np
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
@@ -463,7 +464,7 @@ def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], met
     class TuningEvaluation(BaseCallback):
         def _on_training_start(self) -> None:
             self.cfg = json.loads((run_dir / "config.json").read_text())
-            self.every = max(1, every // self.cfg["n_envs"]) * self.cfg["n_envs"]
+            self.every = every
             start = int(self.model.num_timesteps)
             self.entries = [e for e in read_tuning(run_dir) if e["timesteps"] <= start]
             self.next_eval = (start // self.every + 1) * self.every
@@ -472,7 +473,8 @@ def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], met
         def _on_step(self) -> bool:
             if self.num_timesteps >= self.next_eval:
                 self.next_eval = (self.num_timesteps // self.every + 1) * self.every
-                self._evaluate()
+                if self.num_timesteps < self.cfg["total_timesteps"]:  # the budget's: at the end of the last rollout
+                    self._evaluate()
             return True
 
         def _on_training_end(self) -> None:
@@ -792,7 +794,8 @@ def _best(spec: TuneSpec, rows: list[dict], out: Path) -> dict | None:
     params = json.loads((out / row["run_dir"] / PARAMS_FILE).read_text())
     best = {"trial": row["trial"], "metric": spec.metric, "mode": spec.mode, "score": row["last_score"],
             "steps": row["steps"], "status": row["status"], "algo": spec.algo, "task": spec.task,
-            "tuning_seeds": spec.tuning_seeds, "params": params["params"], "config": params["config"],
+            "tuning_seeds": spec.tuning_seeds, "run_dirs": [f"{row['run_dir']}/s{s}" for s in spec.seeds],
+            "params": params["params"], "config": params["config"],
             "trials": len(rows), "complete": complete}
     (out / "best.json").write_text(json.dumps(best, indent=2))
     doc = (f"slidercrank tune {spec.name}: trial {row['trial']}, {spec.metric} {row['last_score']:.6g} on the tuning "
