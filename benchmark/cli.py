@@ -17,7 +17,7 @@ COMMANDS = {
     "bench": ("slidercrank_env.bench", "measure env steps/s against Gymnasium's Pendulum-v1 and CartPoleVectorEnv"),
     "evaluate": ("benchmark.evaluate", "evaluate one policy (a baseline or a trained agent) on the fixed seed protocol"),
     "compare": ("benchmark.compare", "evaluate the shipped agents and every baseline on the same seeds; write results/"),
-    "train": ("agents.train", "train a PPO or SAC agent (stable-baselines3) from a config file"),
+    "train": ("agents.train", "train a PPO, SAC, TQC or CrossQ agent (stable-baselines3, sb3-contrib) from a config file"),
     "reproduce": ("reproduction.cli", "regenerate the seed paper's studies as figures plus REPORT.md"),
     "frequency-response": ("benchmark.frequency_response",
                            "steady-state RMS / peak w(l/2) of every policy against the crank speed"),

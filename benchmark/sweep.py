@@ -10,7 +10,7 @@ SPEC (a JSON object; only ``algos``, ``tasks`` and ``seeds`` are required)::
     {
       "_doc": "...",                           free text, ignored
       "name": "seeds",                         sweep folder name (default: the file's stem)
-      "algos": ["ppo", "sac"],                 "ppo" and/or "sac"
+      "algos": ["ppo", "sac"],                 any of agents.policy.ALGOS (ppo, sac, tqc, crossq)
       "tasks": ["SliderCrankConstantSpeed-v0", "SliderCrank-v0"],
       "seeds": [0, 1, 2, 3, 4],                training seeds (distinct integers >= 0)
       "env_options": [{}],                     grid axis: env kwargs, merged into env_kwargs
@@ -63,10 +63,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.policy import ALGOS
 from agents.train import deep_merge, resolve_config
 from slidercrank_env.envs.config import task_id
 
-ALGOS = ("ppo", "sac")
 SPEC_KEYS = ("_doc", "name", "algos", "tasks", "seeds", "env_options", "overrides", "config", "exclude", "resources",
              "max_failures", "max_concurrent", "torch_threads", "eval_episodes")
 EXCLUDE_KEYS = ("algo", "task", "seed")
