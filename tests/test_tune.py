@@ -110,6 +110,35 @@ def test_resume_of_a_finished_study_says_so(study, capsys):
     assert "another spec; differing keys: num_samples" in capsys.readouterr().err
 
 
+def test_a_killed_trial_continues_from_its_checkpoint_and_reports_the_same(study, tmp_path):
+    """A finished trial of the study, cut back to its checkpoint at step 256 (a kill just
+    after the tuning evaluation at 384), run again as the restored trial: it continues from
+    the checkpoint and gives the uninterrupted trial's tuning evaluations and reports."""
+    import shutil
+
+    from benchmark.tune import run_trial
+
+    spec_path, out = study
+    spec = TuneSpec.load(spec_path)
+    best = json.loads((out / "best.json").read_text())
+    done = out / "trials" / best["trial"]
+    trial = tmp_path / best["trial"]
+    shutil.copytree(done, trial)
+    run = trial / "s0"
+    for name in ("meta.json", "model.zip", "vecnormalize.pkl", "learning_curve.csv"):
+        (run / name).unlink()
+    assert sorted(p.name for p in (run / "checkpoints").glob("*.zip")) == ["model_256_steps.zip"]
+    tuning = json.loads((run / "tuning.json").read_text())
+    tuning["evaluations"] = tuning["evaluations"][:3]  # 128, 256, 384
+    (run / "tuning.json").write_text(json.dumps(tuning))
+    reports = []
+    run_trial(spec, trial, best["params"], reports.append, trial_id=best["trial"])
+    assert [r["timesteps"] for r in reports] == [384, 512]
+    assert json.loads((run / "meta.json").read_text())["resumed_from_step"] == 256
+    assert (run / "tuning.json").read_text() == (done / "s0" / "tuning.json").read_text()
+    assert reports[-1]["return"] == best["score"]
+
+
 @pytest.mark.parametrize("change, message", [
     ({"num_trials": 3}, "unknown key 'num_trials'; valid keys: _doc, name, algo, task"),
     ({"asha": {"grace": 128}}, "unknown key 'asha.grace'; valid keys: grace_period, reduction_factor, brackets"),
