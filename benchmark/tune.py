@@ -91,7 +91,6 @@ import shutil
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -501,36 +500,14 @@ def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], met
     return TuningEvaluation()
 
 
-@contextmanager
-def _extra_callback(callback):
-    """:func:`agents.train.train` with ``callback`` beside its own (it has no argument for one):
-    its callback factory is wrapped while the training runs."""
-    from stable_baselines3.common.callbacks import CallbackList
-
-    import agents.train as T
-
-    original = T._callbacks
-
-    def callbacks(*args, **kwargs):
-        own, checkpoints = original(*args, **kwargs)
-        return CallbackList([own, callback]), checkpoints
-
-    T._callbacks = callbacks
-    try:
-        yield
-    finally:
-        T._callbacks = original
-
-
 def _train_seed(algo: str, task: str, run_dir: Path, seed: int, overrides: dict, torch_threads: int,
                 trial_id: str, callback) -> None:
     """Train one seed of a trial into ``run_dir``, continuing a partial run of the same config."""
     from agents.train import train
 
     def go(resume: bool) -> None:
-        with _extra_callback(callback):
-            train(algo, task, run_dir, seed=seed, torch_threads=torch_threads, quiet=True,
-                  command=f"slidercrank tune (trial {trial_id})", overrides=overrides, resume=resume)
+        train(algo, task, run_dir, seed=seed, torch_threads=torch_threads, quiet=True,
+              command=f"slidercrank tune (trial {trial_id})", overrides=overrides, resume=resume, callback=callback)
 
     if run_dir.exists():
         try:
