@@ -13,7 +13,7 @@ SliderCrank-v0:
   n_epochs: 5
   gamma: 0.99
   gae_lambda: 0.95
-  learning_rate: !!float 0.0003
+  learning_rate: !!float 0.001
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
