@@ -45,8 +45,10 @@ def test_native_is_the_default_and_a_run_records_its_throughput(tmp_path):
     for algo in ("ppo", "sac", "tqc", "crossq"):
         assert resolve_config(algo, V0)["vec_env"] == "native"
     cfg = resolve_config("ppo", V0)
-    assert (cfg["n_envs"], cfg["total_timesteps"], resolve_config("ppo", CS)["total_timesteps"]) == (256, 4_000_000,
-                                                                                                   2_000_000)
+    assert (cfg["n_envs"], cfg["total_timesteps"], cfg["hyperparams"]["learning_rate"]) == (256, 4_000_000, 1e-3)
+    specialist = resolve_config("ppo", CS)  # at constant speed: more gradient steps per sample (agents/configs/ppo.json)
+    assert (specialist["n_envs"], specialist["total_timesteps"], specialist["hyperparams"]["n_epochs"]) == (8, 1_000_000,
+                                                                                                           10)
     hyper = cfg["hyperparams"]
     assert (hyper["n_steps"], hyper["batch_size"], hyper["n_epochs"]) == (64, 4096, 5)
     assert hyper["policy_kwargs"]["log_std_init"] == -3

@@ -3,6 +3,7 @@ rl_zoo3.enjoy run them on the registered ids (a few thousand steps each)."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -10,7 +11,10 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rl_zoo3")
+# rl_zoo3 runs only in subprocesses: importing it here would patch Gymnasium's TimeLimit for
+# every later test of this worker (rl_zoo3.gym_patches)
+if importlib.util.find_spec("rl_zoo3") is None:
+    pytest.skip("rl_zoo3 is not installed (the zoo extra)", allow_module_level=True)
 yaml = pytest.importorskip("yaml")
 
 import torch.nn as nn  # noqa: E402
