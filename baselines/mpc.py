@@ -80,6 +80,7 @@ class MPC(Controller):
 
     name = "mpc"
     supports = (False, True)
+    plans_to_episode_end = True  # the option episode_end
 
     def __init__(self, env, env_kwargs: Mapping[str, Any] | None = None, **options: Any):
         unknown = sorted(set(options) - set(OPTIONS))
@@ -197,7 +198,8 @@ class MPC(Controller):
         a_plan = row[self._sl_a].reshape(T, nu)
         y_prev = row[self._sl_y]
         first = row[self._ix["steps"]] == 0
-        charged = None if self.episode_steps is None else self.episode_steps - int(row[self._ix["steps"]])
+        left = None if self.episode_steps is None else self.episode_steps - int(row[self._ix["steps"]])
+        charged = left if left is not None and left > 0 else None  # past the known end: plan as if endless
         if self.env_info.prescribed:
             sol, x_new, a_new = self._ltv(b, x, row, x_plan, a_plan, y_prev, first, charged)
         else:

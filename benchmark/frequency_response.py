@@ -533,7 +533,7 @@ def sweep_entries(entries: list[PolicyEntry], env_id: str, ratios: np.ndarray, p
         for entry in entries:
             bar.set_postfix_str(entry.name)
             done = bar.n
-            policy = entry.build(env_id)
+            policy = entry.build(env_id, endless=True)  # the sweep's envs have no time limit
             curve = sweep_policy(policy, env_id, entry.env_kwargs, ratios, protocol, entry.name, entry.kind, bar)
             curve.note = entry.note
             bar.n = done + steps

@@ -73,14 +73,18 @@ class PolicyEntry:
     env_kwargs: dict = field(default_factory=dict)
     note: str = ""
 
-    def build(self, env_id: str, env_kwargs: dict | None = None):
+    def build(self, env_id: str, env_kwargs: dict | None = None, endless: bool = False):
         """The policy object (a baseline planned on the nominal plant of ``env_kwargs``,
-        default this entry's own, or the loaded agent)."""
+        default this entry's own, or the loaded agent). ``endless``: for episodes without a
+        time limit (a baseline that plans to the episode's end, ``plans_to_episode_end``, is
+        told there is none)."""
         kwargs = self.env_kwargs if env_kwargs is None else env_kwargs
         if self.kind == "baseline":
             import baselines
 
-            return baselines.make(self.spec, env_id, kwargs)
+            cls = baselines.BASELINES[self.spec][0]
+            options = {"episode_end": False} if endless and getattr(cls, "plans_to_episode_end", False) else {}
+            return baselines.make(self.spec, env_id, kwargs, **options)
         from agents.policy import load_agent
 
         return load_agent(self.spec)

@@ -172,3 +172,12 @@ def test_folder_of_seed_runs_runs_one_seed(tmp_path):
     assert np.isfinite(curve.rms_w_mm).all() and not curve.failed.any()
     with pytest.raises(ValueError, match="trained on"):
         select([str(multi)], "SliderCrank-v0")
+
+
+def test_the_sweep_tells_a_planner_its_episodes_never_end():
+    from benchmark.policy_sets import PolicyEntry
+
+    mpc = PolicyEntry("mpc", "mpc", "baseline")
+    assert mpc.build("SliderCrank-v0", endless=True).episode_steps is None
+    assert mpc.build("SliderCrank-v0").episode_steps == 500  # the protocol's episodes: planned to their end
+    assert PolicyEntry("fl", "fl", "baseline").build("SliderCrank-v0", endless=True).name == "fl"
