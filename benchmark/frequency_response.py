@@ -489,7 +489,7 @@ def run(args: argparse.Namespace) -> int:
         add_gaps(curves, env_id)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     paths = write_outputs(curves, env_id, env_kwargs, ratios, protocol, args.out, notices, command)
-    table = speed_range_markdown(curves)
+    table = speed_range_markdown(curves) if env_id == CONSTANT_SPEED else ""  # the free crank: no best return
     if table:
         (args.out / "speed_range.md").write_text(
             f"# Over the speed range Ω ∈ [{SPEED_RANGE[0]:g}, {SPEED_RANGE[1]:g}]\n\nCommand: `{command}`\n\n"
