@@ -666,6 +666,17 @@ def _prepare_run_dir(run_dir: Path, cfg: dict, point: ResumePoint, command: str,
         fh.write(command + "\n")
 
 
+def train_continuing(algo: str, env_id: str, out_dir: str | Path, **kwargs) -> Path:
+    """:func:`train` into ``out_dir``, continuing a partial run there of the same config (a
+    folder of another config is trained afresh): how sweep and tune trials resume."""
+    if Path(out_dir).exists():
+        try:
+            return train(algo, env_id, out_dir, resume=True, **kwargs)
+        except ResumeRefused:
+            shutil.rmtree(out_dir)
+    return train(algo, env_id, out_dir, resume=False, **kwargs)
+
+
 def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps: int | None = None,
           n_envs: int | None = None, config_file: str | Path | None = None, torch_threads: int = 1,
           quiet: bool = False, command: str | None = None, overrides: dict | None = None,

@@ -18,7 +18,7 @@ import json
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any
 
@@ -478,7 +478,7 @@ def _periodic_optimum(key: str, weights: str, voltage_bound: float | None, max_p
         v = v * params.voltage_limit
     w = Hp @ v + gp
     a = v / params.voltage_limit
-    steady_cost = -StepCost(**{**cost.__dict__, "prev_action": float(a[-1])}).episode_return(w, a) / M
+    steady_cost = -replace(cost, prev_action=float(a[-1])).episode_return(w, a) / M  # the cycle closes on a[-1]
     return {
         "omega_ratio": float(cfg["omega_ref"]), "omega": omega, "voltage_bound": bound, "objective": objective,
         "return_per_episode": -DEFAULT_EPISODE_STEPS * steady_cost,

@@ -59,6 +59,7 @@ import numpy as np
 
 from slidercrank_env.envs.config import (
     CONSTANT_SPEED,
+    DEFAULT_EPISODE_STEPS,
     W_FAIL_PER_LENGTH,
     W_SCALE_PER_LENGTH,
     env_config,
@@ -245,8 +246,6 @@ def _lockstep(policy, envs: list, total: int, seed: int, bar):
 
 
 def _measure(name, kind, ratios, omegas, w, speed, end, window, dt, free_crank: bool, reward=None) -> Curve:
-    from slidercrank_env.envs.config import DEFAULT_EPISODE_STEPS
-
     K = len(ratios)
     out = {key: np.full(K, np.nan) for key in ("rms", "peak", "err", "mean", "return")}
     for b in range(K):
@@ -296,7 +295,8 @@ def open_loop_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, proto
     curve = _measure(OPEN_LOOP_REFERENCE, "reference", ratios, omegas, w, w, np.full(K, total), window, dt, False)
     if task_id(env_id) == CONSTANT_SPEED:  # zero voltage: the vibration term alone
         w_scale_mm = 1e3 * W_SCALE_PER_LENGTH * p.l
-        curve.return_per_episode = -cfg["reward_weights"]["vibration"] * (curve.rms_w_mm / w_scale_mm) ** 2 * 500
+        curve.return_per_episode = (-cfg["reward_weights"]["vibration"] * (curve.rms_w_mm / w_scale_mm) ** 2
+                                    * DEFAULT_EPISODE_STEPS)
     curve.failed = diverged
     curve.speed_err_pct[:] = np.nan
     curve.mean_speed_ratio[:] = np.nan

@@ -57,7 +57,6 @@ import csv
 import json
 import math
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -286,18 +285,10 @@ def _final_eval(run_dir: Path) -> tuple[float, int]:
 
 def _train_trial(config: dict, run_dir: Path, torch_threads: int) -> None:
     """Train the trial into ``run_dir``, continuing a partial run of the same config."""
-    from agents.train import ResumeRefused, train
+    from agents.train import train_continuing
 
-    def go(resume: bool) -> None:
-        train(config["algo"], config["task"], run_dir, seed=config["seed"], torch_threads=torch_threads, quiet=True,
-              command=f"slidercrank sweep (trial {config['trial']})", overrides=config["overrides"], resume=resume)
-
-    if run_dir.exists():
-        try:
-            return go(resume=True)
-        except ResumeRefused:
-            shutil.rmtree(run_dir)
-    go(resume=False)
+    train_continuing(config["algo"], config["task"], run_dir, seed=config["seed"], torch_threads=torch_threads,
+                     quiet=True, command=f"slidercrank sweep (trial {config['trial']})", overrides=config["overrides"])
 
 
 def execute_trial(config: dict, run_dir: str | Path, torch_threads: int = 1, eval_episodes: int = 0) -> dict:

@@ -87,7 +87,6 @@ import json
 import math
 import os
 import random
-import shutil
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -95,7 +94,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.train import ConfigError, ResumeRefused, deep_merge, differing_keys, read_json, resolve_config
+from agents.train import ConfigError, deep_merge, differing_keys, read_json, resolve_config
 from slidercrank_env import evaluation as E
 from slidercrank_env.envs.config import task_id
 
@@ -503,18 +502,10 @@ def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], met
 def _train_seed(algo: str, task: str, run_dir: Path, seed: int, overrides: dict, torch_threads: int,
                 trial_id: str, callback) -> None:
     """Train one seed of a trial into ``run_dir``, continuing a partial run of the same config."""
-    from agents.train import train
+    from agents.train import train_continuing
 
-    def go(resume: bool) -> None:
-        train(algo, task, run_dir, seed=seed, torch_threads=torch_threads, quiet=True,
-              command=f"slidercrank tune (trial {trial_id})", overrides=overrides, resume=resume, callback=callback)
-
-    if run_dir.exists():
-        try:
-            return go(resume=True)
-        except ResumeRefused:
-            shutil.rmtree(run_dir)
-    go(resume=False)
+    train_continuing(algo, task, run_dir, seed=seed, torch_threads=torch_threads, quiet=True,
+                     command=f"slidercrank tune (trial {trial_id})", overrides=overrides, callback=callback)
 
 
 def run_trial(spec: TuneSpec, trial_dir: Path, params: dict, report: Callable[[dict], None],
