@@ -152,20 +152,32 @@ class TrackingQP:
         return scale
 
     def _hessian(self) -> sp.csc_matrix:
-        n_u, T, w = self.n_u, self.T, self.weights
+        """Upper triangle of the cost's Hessian: a block of the stage state Hessian per step
+        (states of step j at ``ix[j]``) and, per action channel, the tridiagonal effort and
+        rate terms over the steps (``iu[:, i]``)."""
+        n_x, n_u, T, w = self.n_x, self.n_u, self.T, self.weights
         s = self.stage_scale
-        P = sp.lil_matrix((self.n_z, self.n_z))
         Hx = self._stage_state_hessian()
-        for j in range(T):
-            P[np.ix_(self.ix[j], self.ix[j])] = s[j] * Hx
+        hr, hc = np.nonzero(Hx)
+        rows = [(self.ix[:, hr]).ravel()]
+        cols = [(self.ix[:, hc]).ravel()]
+        vals = [(s[:, None] * Hx[hr, hc][None, :]).ravel()]
         e, r = 2 * w.effort / n_u, 2 * w.rate / (4 * n_u)
-        for j in range(T):
-            for i in range(n_u):
-                k = self.iu[j, i]
-                P[k, k] = (e + r) * s[j] + (r * s[j + 1] if j < T - 1 else 0.0)
-                if j < T - 1:
-                    P[k, self.iu[j + 1, i]] = P[self.iu[j + 1, i], k] = -r * s[j + 1]
-        return sp.triu(P.tocsc(), format="csc")
+        diagonal = (e + r) * s
+        diagonal[:-1] += r * s[1:]
+        rows.append(self.iu.ravel())
+        cols.append(self.iu.ravel())
+        vals.append(np.repeat(diagonal, n_u))
+        if r != 0:
+            rows.append(self.iu[:-1].ravel())
+            cols.append(self.iu[1:].ravel())
+            vals.append(np.repeat(-r * s[1:], n_u))
+        rows, cols, vals = map(np.concatenate, (rows, cols, vals))
+        upper = rows <= cols
+        P = sp.csc_matrix((vals[upper], (rows[upper], cols[upper])), shape=(self.n_z, self.n_z))
+        P.eliminate_zeros()
+        P.sort_indices()
+        return P
 
     # ----- one solve -----------------------------------------------------------------------------
     def solve(self, A: np.ndarray, B: np.ndarray, d: np.ndarray, dx0: np.ndarray, x_bar: np.ndarray,

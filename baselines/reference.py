@@ -52,6 +52,7 @@ class Reference:
                              f"best return exists: use the 'best-return' oracle")
         self.options = {"horizon": HORIZON_PERIODS * _horizon(None, info), "start_iterations": START_ITERATIONS,
                         **options}
+        self._env, self._env_kwargs = env, env_kwargs
         self._plans: dict = {}
         self._mpc: MPC | None = None
         self._armed = False
@@ -64,6 +65,13 @@ class Reference:
         except ImportError:
             return False
         return task_id(env_id) == V0
+
+    def planner(self, plant=None, **options: Any) -> MPC:
+        """The MPC that plans on ``plant`` (default the nominal one), with the reference's
+        options and ``options`` over them: the oracle's policy where the plant is known
+        beforehand, e.g. ``episode_end=False`` for the steady state of an endless run."""
+        plant = self.env_info.params if plant is None else plant
+        return MPC(self._env, self._env_kwargs, nominal_params=plant, **{**self.options, **options})
 
     def bind_episode(self, env) -> None:
         """Give the oracle the env of the episode that was just reset (its true plant)."""

@@ -73,6 +73,8 @@ from .policy_sets import PolicyEntry, add_sweep_args, batched, select, task_kwar
 OPEN_LOOP_REFERENCE = "open-loop (rod)"
 OPTIMUM_REFERENCE = "periodic optimum"
 BEST_RETURN_REFERENCE = "periodic best return"
+#: The free crank's yardstick of the return gap: the reference oracle's steady state.
+FREE_CRANK_REFERENCE = "reference"
 #: Held voltages per cycle of the periodic optimum: one crank period (its hold period then
 #: differs from dt by under dt / 2 per period, 0.1 % at Omega = 0.1) unless more periods fit
 #: in this many steps; the solve is cubic in it.
@@ -140,6 +142,11 @@ class SteadyState:
         period = 2 * math.pi / np.asarray(omegas, dtype=np.float64)
         periods = np.ceil(self.min_window_s / period - 1e-9)
         return np.maximum(1, np.round(periods * period / dt)).astype(int), periods.astype(int)
+
+
+#: The per-speed arrays of a :class:`Curve`, in its field order.
+CURVE_ARRAYS = ("omega_ratio", "rms_w_mm", "peak_w_mm", "failed", "failure_time_s", "speed_err_pct",
+                "mean_speed_ratio", "return_per_episode")
 
 
 @dataclass
@@ -350,6 +357,26 @@ def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
     return curves, ""
 
 
+def free_crank_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray, protocol: SteadyState,
+                         progress: bool = False) -> Curve:
+    """The reference oracle's (:mod:`baselines.reference`) steady state on the free crank, one
+    speed at a time: its MPC on the sweep's plant with a horizon of two crank periods of that
+    speed, endless (``episode_end=False``)."""
+    from tqdm.auto import tqdm
+
+    from baselines.reference import Reference
+
+    parts = []
+    for om in tqdm(ratios, desc=FREE_CRANK_REFERENCE, unit="speed", disable=not progress):
+        planner = Reference(env_id, {**env_kwargs, "omega_ref": float(om)}).planner(episode_end=False)
+        parts.append(sweep_policy(planner, env_id, env_kwargs, np.array([om]), protocol, FREE_CRANK_REFERENCE,
+                                  "reference"))
+    curve = Curve(FREE_CRANK_REFERENCE, "reference", *(np.concatenate([getattr(c, f) for c in parts]) for f in
+                                                        CURVE_ARRAYS))
+    curve.note = "the oracle-model MPC with a horizon of two crank periods at each speed"
+    return curve
+
+
 # ----- outputs -------------------------------------------------------------------------------
 def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np.ndarray, protocol: SteadyState,
                   out: Path, notices: list[str], command: str) -> list[Path]:
@@ -408,7 +435,8 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
         panels.insert(0, ("cost", "steady-state cost per episode\n(- return over 500 steps)"))
     fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.3 * len(panels)), sharex=True)
     styles = {OPEN_LOOP_REFERENCE: dict(color="k", ls="--", lw=1.2), OPTIMUM_REFERENCE: dict(color="k", ls=":", lw=1.6),
-              BEST_RETURN_REFERENCE: dict(color="m", ls="-", lw=2.0, alpha=0.6)}
+              BEST_RETURN_REFERENCE: dict(color="m", ls="-", lw=2.0, alpha=0.6),
+              FREE_CRANK_REFERENCE: dict(color="m", ls="-", lw=2.0, alpha=0.6, marker="s", ms=3)}
     policy_index = 0
     for c in curves:
         if c.kind == "reference":
@@ -422,7 +450,7 @@ def plot(curves: list[Curve], path: Path, env_id: str, rod_mm: float) -> Path:
             else:
                 y = getattr(c, key)
                 y = y if key == "speed_err_pct" else np.maximum(y, PLOT_FLOOR_MM)
-            if c.kind == "reference" and key == "speed_err_pct":
+            if key == "speed_err_pct" and not np.isfinite(y).any():
                 continue
             ax.plot(c.omega_ratio, np.where(c.failed, np.nan, y), label=c.name, **style)
             if c.kind != "reference" and c.failed.any():
@@ -486,21 +514,29 @@ def run(args: argparse.Namespace) -> int:
         curves += optima
         if notice:
             notices.append(notice)
+        if env_id != CONSTANT_SPEED:
+            speeds = optimum_speeds(ratios, args.optimum_step)
+            speeds = speeds[(speeds >= SPEED_RANGE[0] - 1e-9) & (speeds <= SPEED_RANGE[1] + 1e-9)]
+            if speeds.size:
+                curves.append(free_crank_reference(env_id, task_kwargs(env_kwargs), speeds, protocol,
+                                                   not args.no_progress))
         add_gaps(curves, env_id)
     command = "slidercrank " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     paths = write_outputs(curves, env_id, env_kwargs, ratios, protocol, args.out, notices, command)
-    table = speed_range_markdown(curves) if env_id == CONSTANT_SPEED else ""  # the free crank: no best return
+    yardstick = return_yardstick(env_id)
+    table = speed_range_markdown(curves, yardstick)
     if table:
         (args.out / "speed_range.md").write_text(
             f"# Over the speed range Ω ∈ [{SPEED_RANGE[0]:g}, {SPEED_RANGE[1]:g}]\n\nCommand: `{command}`\n\n"
-            "Steady-state return gaps to the periodic best return at each speed of the grid where it was computed; "
-            f"where the best return per episode is above {SMALL_RETURN:g} the shortfall is given in absolute return "
+            f"Steady-state return gaps to the {yardstick} at each speed of the grid where it was computed; "
+            f"where its return per episode is above {SMALL_RETURN:g} the shortfall is given in absolute return "
             f"instead.\n\n{table}\n")
         paths.append(args.out / "speed_range.md")
         if args.readme is not None:
             from .reporting import replace_readme_block
 
-            args.readme.write_text(replace_readme_block(args.readme.read_text(), table, "speed range"))
+            block = "speed range" if env_id == CONSTANT_SPEED else "free-crank speed range"
+            args.readme.write_text(replace_readme_block(args.readme.read_text(), table, block))
     for notice in notices:
         print(f"notice: {notice}")
     print(summary_text(curves))
@@ -508,11 +544,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def return_yardstick(env_id: str) -> str:
+    """The reference curve of the return gap: the periodic best return at constant speed; on
+    the free crank the reference oracle's steady state (its reward's tracking term has no
+    imposed-speed counterpart, so the periodic best return does not bound it)."""
+    return BEST_RETURN_REFERENCE if task_id(env_id) == CONSTANT_SPEED else FREE_CRANK_REFERENCE
+
+
 def add_gaps(curves: list[Curve], env_id: str) -> None:
-    """Every policy curve's gaps to the periodic references among ``curves``. On the free
-    crank only the RMS gap: its reward's tracking term has no imposed-speed counterpart."""
+    """Every policy curve's gaps to the reference curves among ``curves``: the return gap
+    to :func:`return_yardstick`'s curve, the RMS gap to the periodic optimum."""
     by_name = {c.name: c for c in curves if c.kind == "reference"}
-    best = by_name.get(BEST_RETURN_REFERENCE) if task_id(env_id) == CONSTANT_SPEED else None
+    best = by_name.get(return_yardstick(env_id))
     for c in curves:
         if c.kind != "reference":
             c.add_gaps(best, by_name.get(OPTIMUM_REFERENCE))
@@ -548,11 +591,13 @@ SPEED_RANGE = (0.1, 0.45)
 SMALL_RETURN = -3.0
 
 
-def speed_range_markdown(curves: list[Curve], lo: float = SPEED_RANGE[0], hi: float = SPEED_RANGE[1]) -> str:
-    """Per policy over the speeds in [lo, hi] where the periodic best return was computed:
-    its mean and worst return gap [%] where the best return is below :data:`SMALL_RETURN`,
-    its worst shortfall in absolute return where it is above, and its failed speeds."""
-    best = next((c for c in curves if c.name == BEST_RETURN_REFERENCE), None)
+def speed_range_markdown(curves: list[Curve], yardstick: str = BEST_RETURN_REFERENCE, lo: float = SPEED_RANGE[0],
+                         hi: float = SPEED_RANGE[1]) -> str:
+    """Per policy over the speeds in [lo, hi] where the ``yardstick`` curve was computed:
+    its mean and worst return gap [%] where the yardstick's return is below
+    :data:`SMALL_RETURN`, its worst shortfall in absolute return where it is above, and its
+    failed speeds."""
+    best = next((c for c in curves if c.name == yardstick), None)
     if best is None:
         return ""
     inside = (best.omega_ratio >= lo - 1e-9) & (best.omega_ratio <= hi + 1e-9) & np.isfinite(best.return_per_episode)

@@ -13,6 +13,7 @@ import baselines
 from benchmark import frequency_response as F
 from benchmark.cli import main as cli
 from benchmark.policy_sets import RowwisePolicy, agent_run, select
+from benchmark.reporting import readme_markers
 
 SHORT = F.SteadyState(settle_decays=0.5, min_window_s=0.5)
 
@@ -60,6 +61,32 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     assert float(fl["return_gap_pct"]) == pytest.approx(
         100 * (float(best["return_per_episode"]) - float(fl["return_per_episode"]))
         / abs(float(best["return_per_episode"])), rel=1e-9)
+
+
+def test_free_crank_return_gap_is_to_the_reference_curve(tmp_path):
+    out, readme = tmp_path / "fr", tmp_path / "README.md"
+    start, end = readme_markers("free-crank speed range")
+    readme.write_text(f"intro\n{start}\nold\n{end}\nrest\n")
+    rc = cli(["frequency-response", "--env", "SliderCrank-v0", "--policies", "mpc", "pi-dvf", "--speeds", "0.25,0.4,0.5",
+              "--settle-decays", "0.5", "--window", "0.5", "--optimum-step", "0.05", "--out", str(out),
+              "--readme", str(readme), "--no-progress"])
+    assert rc == 0
+    by = {(r["policy"], float(r["omega_ratio"])): r for r in _rows(out / "frequency_response.csv")}
+    # the reference runs over the speed range only, and holds the speed better than the PI loop
+    assert (F.FREE_CRANK_REFERENCE, 0.5) not in by
+    for om in (0.25, 0.4):
+        ref, pi, mpc = by[(F.FREE_CRANK_REFERENCE, om)], by[("pi-dvf", om)], by[("mpc", om)]
+        assert ref["kind"] == "reference" and float(ref["speed_err_pct"]) < float(pi["speed_err_pct"])
+        assert float(pi["return_gap_pct"]) == pytest.approx(
+            100 * (float(ref["return_per_episode"]) - float(pi["return_per_episode"]))
+            / abs(float(ref["return_per_episode"])), rel=1e-9)
+        assert float(pi["return_gap_pct"]) > 20 and abs(float(mpc["return_gap_pct"])) < 5
+        assert float(pi["rms_gap_pct"]) > 0  # the RMS floor of the same rod at the imposed speed
+    assert by[("pi-dvf", 0.5)]["return_gap_pct"] == "nan"
+    table = (out / "speed_range.md").read_text()
+    assert "to the reference at each speed" in table and "| `pi-dvf` |" in table and "| `mpc` |" in table
+    text = readme.read_text()
+    assert "old" not in text and "| `pi-dvf` |" in text and text.endswith(f"{end}\nrest\n")
 
 
 def test_periodic_best_return_without_effort_and_rate_is_the_rms_floor():

@@ -12,7 +12,7 @@ from scipy.optimize import lsq_linear, minimize
 
 import baselines
 import slidercrank_env  # noqa: F401
-from baselines._mpc_qp import TRACKING_BAND
+from baselines._mpc_qp import TRACKING_BAND, StageWeights, TrackingQP
 from baselines.linear_model import constant_speed_steps, episode_steps
 from baselines.mpc import MPC
 from slidercrank_env.evaluation import evaluate
@@ -228,3 +228,36 @@ def test_bad_options():
         MPC(V0, start_iterations=0)
     with pytest.raises(ValueError, match="observation"):
         MPC(CS, {"observation": "sensors"})
+
+
+@pytest.mark.parametrize("n_x, n_u, weights, charged", [
+    (4, 2, StageWeights(1.0, 0.05, 0.05, 3.0), 7),
+    (2, 1, StageWeights(1.0, 0.05, 0.05), 12),
+    (4, 2, StageWeights(1.0, 0.0, 0.0, 3.0), 3),
+    (6, 2, StageWeights(0.7, 0.2, 0.0, 1.0), 12),
+])
+def test_qp_objective_equals_the_stage_costs(n_x, n_u, weights, charged):
+    """The QP's quadratic and linear terms are the change of the summed stage costs (the
+    reward's form, stages after the episode's end scaled by AFTER_END) from the plan."""
+    rng = np.random.default_rng(n_x + n_u + charged)
+    T, speed, omega = 12, (n_x // 2 if weights.tracking else None), 1.7
+    output, sx = rng.normal(size=n_x), rng.uniform(0.5, 2.0, n_x)
+    qp = TrackingQP(n_x, n_u, T, output, weights, sx, np.ones(n_u), speed)
+    qp.charged, qp.omega_ref = charged, omega
+    P = qp._hessian().toarray()
+    P = P + np.triu(P, 1).T
+    s = qp.stage_scale
+
+    def cost(x, a, a_prev):
+        rate = np.diff(np.vstack([a_prev[None], a]), axis=0) / 2
+        per_stage = (weights.vibration * (x @ output) ** 2 + weights.effort * np.mean(a**2, axis=1)
+                     + weights.rate * np.mean(rate**2, axis=1))
+        if speed is not None:
+            per_stage = per_stage + weights.tracking / (2 * TRACKING_BAND) * ((x[:, speed] - omega) / omega) ** 2
+        return float(s @ per_stage)
+
+    x_bar, a_bar, a_prev = rng.normal(size=(T, n_x)), rng.normal(size=(T, n_u)), rng.normal(size=n_u)
+    z = rng.normal(size=qp.n_z)
+    dx, da = z[qp.ix] * sx, z[qp.iu]
+    change = cost(x_bar + dx, a_bar + da, a_prev) - cost(x_bar, a_bar, a_prev)
+    assert 0.5 * z @ P @ z + qp._linear_cost(x_bar, a_bar, a_prev) @ z == pytest.approx(change, rel=1e-12)
