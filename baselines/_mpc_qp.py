@@ -155,7 +155,7 @@ class TrackingQP:
         """Upper triangle of the cost's Hessian: a block of the stage state Hessian per step
         (states of step j at ``ix[j]``) and, per action channel, the tridiagonal effort and
         rate terms over the steps (``iu[:, i]``)."""
-        n_x, n_u, T, w = self.n_x, self.n_u, self.T, self.weights
+        n_u, w = self.n_u, self.weights
         s = self.stage_scale
         Hx = self._stage_state_hessian()
         hr, hc = np.nonzero(Hx)
