@@ -24,6 +24,10 @@ normalization, replay buffer, learning curve) to the same budget; the config mus
 saved one. SIGINT or SIGTERM saves a checkpoint at the next rollout boundary and exits with
 128 + the signal number.
 
+Generalists over a speed range: ``"reward_scale": "best_return"`` trains on the reward in
+units of the periodic best return at each episode's speed (:mod:`agents.reward_scale`); the
+evaluations read the task's reward.
+
 Residual RL (``--residual NAME``, :mod:`agents.residual`): the agent learns a correction
 added to the baseline NAME's action; the spec (base, scale, observation of the base action)
 is stored as ``"residual"`` in ``config.json`` and ``meta.json``, from which
@@ -60,7 +64,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 VEC_ENVS = ("native", "dummy", "subproc")
 TOP_KEYS = ("_doc", "algo", "env_id", "seed", "n_envs", "vec_env", "total_timesteps", "normalize", "env_kwargs",
-            "eval", "checkpoint_freq", "hyperparams", "residual")
+            "eval", "checkpoint_freq", "hyperparams", "residual", "reward_scale")
 #: set by the trainer, not by a config
 OWN_ARGUMENTS = ("self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 POLICY_ARGUMENTS = ("self", "observation_space", "action_space", "lr_schedule")
@@ -224,6 +228,13 @@ def _check_values(cfg: dict, source) -> None:
     _check_env_kwargs(cfg, source("env_kwargs"))
     if cfg.get("residual") is not None:
         _check_residual(cfg, source("residual"))
+    if cfg.get("reward_scale") is not None:
+        from .reward_scale import check_reward_scale
+
+        try:
+            check_reward_scale(cfg["reward_scale"], cfg["env_id"])
+        except ValueError as err:
+            raise ConfigError(f"{source('reward_scale')}: {err}") from None
 
 
 def _check_env_kwargs(cfg: dict, source: str) -> None:
@@ -297,11 +308,14 @@ def package_version() -> str:
 # ----- environments ------------------------------------------------------------------------
 def make_envs(cfg: dict, seed: int, n_envs: int, training: bool, vec_env: str | None = None):
     """SB3 VecEnv of ``n_envs`` monitored envs of ``vec_env`` kind (default the config's),
-    with the residual action if the config has a ``residual`` spec, in VecNormalize."""
+    with the residual action if the config has a ``residual`` spec and, for training, the
+    config's ``reward_scale`` (:mod:`agents.reward_scale`), in VecNormalize."""
+    from .reward_scale import scaled_reward_vec_env
+
     kind = vec_env or cfg["vec_env"]
     venv = _native_envs(cfg, n_envs) if kind == "native" else _gym_envs(cfg, n_envs, seed, kind)
     venv.seed(seed)
-    return _normalized(venv, cfg, training)
+    return _normalized(scaled_reward_vec_env(venv, cfg, training), cfg, training)
 
 
 def _normalized(venv, cfg: dict, training: bool):
