@@ -53,11 +53,13 @@ class ResidualSpec:
     ``base``: the baseline's name (``baselines.BASELINES``); ``scale`` (> 0): the residual's
     authority in action units (the residual action lies in [-1, 1], the env's action box is
     [-1, 1] with the real actuators, so 0.5 lets the agent move an action by half its
-    range); ``include_base_action``: the agent observes the base action after the env's
-    observation; ``base_options``: keyword arguments of the baseline's constructor."""
+    range), one number or one per action (e.g. ``[0.1, 1.0]`` on SliderCrank-v0: a tenth
+    of the torque range, the whole voltage range); ``include_base_action``: the agent
+    observes the base action after the env's observation; ``base_options``: keyword
+    arguments of the baseline's constructor."""
 
     base: str
-    scale: float = 0.5
+    scale: float | tuple[float, ...] = 0.5
     include_base_action: bool = True
     base_options: dict = field(default_factory=dict)
 
@@ -66,19 +68,30 @@ class ResidualSpec:
 
         if self.base not in baselines.BASELINES:
             raise ValueError(f"base must be one of {sorted(baselines.BASELINES)}, got {self.base!r}")
-        if isinstance(self.scale, bool) or not isinstance(self.scale, (int, float)) or not (
-                math.isfinite(self.scale) and self.scale > 0):
-            raise ValueError(f"scale must be a finite positive number, got {self.scale!r}")
+        per_action = isinstance(self.scale, (list, tuple))
+        values = list(self.scale) if per_action else [self.scale]
+        if not values or not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+                                 for v in values):
+            raise ValueError(f"scale must be a finite positive number or a list of them (one per action), "
+                             f"got {self.scale!r}")
         if not isinstance(self.include_base_action, bool):
             raise ValueError(f"include_base_action must be a bool, got {self.include_base_action!r}")
         if not isinstance(self.base_options, Mapping):
             raise ValueError(f"base_options must be a dict of the baseline's keyword arguments, "
                              f"got {self.base_options!r}")
-        object.__setattr__(self, "scale", float(self.scale))
+        object.__setattr__(self, "scale", tuple(float(v) for v in values) if per_action else float(values[0]))
         object.__setattr__(self, "base_options", dict(self.base_options))
 
+    def scales(self, n_actions: int) -> np.ndarray:
+        """The scale per action (float32, ``(n_actions,)``); ValueError for a list of another length."""
+        if isinstance(self.scale, tuple) and len(self.scale) != n_actions:
+            raise ValueError(f"scale: the env has {n_actions} actions, got {len(self.scale)} scales {list(self.scale)}")
+        return np.broadcast_to(np.asarray(self.scale, dtype=np.float32), (n_actions,)).copy()
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        out["scale"] = list(self.scale) if isinstance(self.scale, tuple) else self.scale
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ResidualSpec:
@@ -138,6 +151,7 @@ class ResidualActionWrapper(gym.Wrapper):
         self.residual_spec = ResidualSpec(base, scale, include_base_action, dict(base_options or {}))
         self.controller = self.residual_spec.controller(env)
         box = env.action_space
+        self._scale = self.residual_spec.scales(box.shape[0])
         self._low = np.asarray(box.low, dtype=np.float32)
         self._high = np.asarray(box.high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=box.shape, dtype=np.float32)
@@ -157,7 +171,7 @@ class ResidualActionWrapper(gym.Wrapper):
         return self._observe(obs), info
 
     def step(self, action):
-        applied = combine(self._base_action, np.asarray(action).reshape(self._low.shape), self.residual_spec.scale,
+        applied = combine(self._base_action, np.asarray(action).reshape(self._low.shape), self._scale,
                           self._low, self._high)
         obs, reward, terminated, truncated, info = self.env.step(applied)
         if not (terminated or truncated):
@@ -187,6 +201,7 @@ def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = N
             self.residual_spec = ResidualSpec.from_dict(spec)
             self.controller = self.residual_spec.controller(env_id, env_kwargs)
             box = venv.action_space
+            self._scale = self.residual_spec.scales(box.shape[0])
             self._low = np.asarray(box.low, dtype=np.float32)
             self._high = np.asarray(box.high, dtype=np.float32)
             include = self.residual_spec.include_base_action
@@ -203,7 +218,7 @@ def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = N
         def step_async(self, actions):
             residual = np.asarray(actions).reshape(self._base_actions.shape)
             self._applied = self._base_actions
-            self.venv.step_async(combine(self._applied, residual, self.residual_spec.scale, self._low, self._high))
+            self.venv.step_async(combine(self._applied, residual, self._scale, self._low, self._high))
 
         def step_wait(self):
             obs, rewards, dones, infos = self.venv.step_wait()
@@ -239,6 +254,7 @@ class ResidualPolicy:
         info = controller.env_info
         self._low = np.asarray(info.action_low, dtype=np.float32)
         self._high = np.asarray(info.action_high, dtype=np.float32)
+        self._scale = spec.scales(self._low.shape[0])
 
     @property
     def meta(self) -> dict:
@@ -265,6 +281,6 @@ class ResidualPolicy:
         agent_obs = np.concatenate([obs, base_action], axis=-1) if self.residual_spec.include_base_action else obs
         residual, agent_state = self.agent.predict(agent_obs, state=agent_state, episode_start=episode_start,
                                                    deterministic=deterministic)
-        applied = combine(base_action, np.asarray(residual).reshape(base_action.shape), self.residual_spec.scale,
+        applied = combine(base_action, np.asarray(residual).reshape(base_action.shape), self._scale,
                           self._low, self._high)
         return applied, (base_state, agent_state)

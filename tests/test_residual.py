@@ -58,6 +58,25 @@ def test_the_applied_action_is_clipped_to_the_env_box():
     wrapper.close()
 
 
+def test_a_scale_per_action():
+    wrapper = ResidualActionWrapper(gym.make(V0), base="pi-dvf", scale=[0.1, 1.0])
+    wrapper.reset(seed=3)
+    base = wrapper.base_action
+    _obs, _r, _te, _tr, info = wrapper.step(np.array([1.0, -0.5], dtype=np.float32))
+    p = wrapper.unwrapped.params
+    expected = np.clip(base + np.array([0.1, -0.5]), -1, 1)
+    assert info["torque"] == pytest.approx(expected[0] * p.torque_limit, rel=1e-6)
+    assert info["voltage"] == pytest.approx(expected[1] * p.voltage_limit, rel=1e-6)
+    spec = wrapper.residual_spec
+    assert spec.to_dict()["scale"] == [0.1, 1.0] and ResidualSpec.from_dict(spec.to_dict()) == spec
+    with pytest.raises(ValueError, match="the env has 1 actions, got 2 scales"):
+        ResidualActionWrapper(gym.make("SliderCrankConstantSpeed-v0"), base="pi-dvf", scale=[0.1, 1.0])
+    for bad in ([], [0.1, -1.0], [0.1, True]):
+        with pytest.raises(ValueError, match="scale must be"):
+            ResidualSpec("pi-dvf", scale=bad)
+    wrapper.close()
+
+
 def test_observation_carries_the_base_action_when_asked():
     with_base = ResidualActionWrapper(gym.make(V0), base="fl")
     plain = ResidualActionWrapper(gym.make(V0), base="fl", include_base_action=False)
