@@ -1,25 +1,26 @@
 """Model-based and practitioner baseline controllers with stable-baselines3's predict protocol.
 
-===============  ========================================================  ==============
-name             controller                                                tasks
-===============  ========================================================  ==============
-``fl``           feedback linearization / computed torque (paper §4.1)     both
-``smc-sign``     sliding mode, sign(s) (paper §4.2, chattering)            constant speed
-``smc-eq``       sliding mode, equivalent control (Filippov, paper)        constant speed
-``smc-bl``       sliding mode, boundary layer sat(s/phi)                   constant speed
-``pi-dvf``       PI crank speed + direct modal velocity feedback           both
-``open-loop``    constant torque, zero voltage                             both
-``mpc``          model-predictive control, OSQP (the ``mpc`` extra)        both
-``optimum``      oracle: the episode's lowest RMS w(l/2) under the limits  constant speed
-``best-return``  oracle: the episode's best return under the limits        constant speed
-``reference``    oracle: long-horizon MPC on the episode's true plant      free crank
-===============  ========================================================  ==============
+=================  ========================================================  ==============
+name               controller                                                tasks
+=================  ========================================================  ==============
+``fl``             feedback linearization / computed torque (paper §4.1)     both
+``smc-sign``       sliding mode, sign(s) (paper §4.2, chattering)            constant speed
+``smc-eq``         sliding mode, equivalent control (Filippov, paper)        constant speed
+``smc-bl``         sliding mode, boundary layer sat(s/phi)                   constant speed
+``pi-dvf``         PI crank speed + direct modal velocity feedback           both
+``pi-dvf-tuned``   the same, speed loop tuned for the nominal plant          free crank
+``open-loop``      constant torque, zero voltage                             both
+``mpc``            model-predictive control, OSQP (the ``mpc`` extra)        both
+``optimum``        oracle: the episode's lowest RMS w(l/2) under the limits  constant speed
+``best-return``    oracle: the episode's best return under the limits        constant speed
+``reference``      oracle: long-horizon MPC on the episode's true plant      free crank
+=================  ========================================================  ==============
 
-``optimum``, ``best-return`` (:mod:`baselines.optimum`) and ``reference``
+``optimum``, ``    st-return`` (:mod:`baselines.optimum`) and ``reference``
 (:mod:`baselines.reference`) are oracles, the yardsticks of the gaps: they read the true
 state or plant of the episode through ``bind_episode(env)``, which the evaluation protocol
 calls after each reset, and are listed by :func:`applicable` only with ``oracles=True``.
-``mpc`` and ``reference`` need OSQP (the ``mpc`` extra) at construction.
+``mpc`` and ``r    erence`` need OSQP (the ``mpc`` extra) at construction.
 
 >>> import baselines
 >>> [n for n in baselines.applicable("SliderCrankConstantSpeed-v0") if n != "mpc"]
@@ -27,7 +28,7 @@ calls after each reset, and are listed by :func:`applicable` only with ``oracles
 >>> baselines.applicable("SliderCrankConstantSpeed-v0", oracles=True)[-2:]
 ['optimum', 'best-return']
 >>> [n for n in baselines.applicable("SliderCrank-v0", oracles=True) if n != "mpc"]
-['fl', 'pi-dvf', 'open-loop', 'reference']
+['fl', 'pi-dvf', 'pi-dvf-tuned', 'open-loop', 'reference']
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization
 from .mpc import MPC
 from .optimum import BestReturn, Optimum
-from .practitioner import OpenLoop, PIModalVelocityFeedback
+from .practitioner import OpenLoop, PIModalVelocityFeedback, TunedPIModalVelocityFeedback
 from .reference import Reference
 from .sliding_mode import SlidingMode
 
@@ -48,6 +49,7 @@ REGISTERED: tuple[tuple[type, dict[str, Any]], ...] = (
     (FeedbackLinearization, {}),
     *((SlidingMode, {"variant": variant}) for variant in SlidingMode.variant_names),
     (PIModalVelocityFeedback, {}),
+    (TunedPIModalVelocityFeedback, {}),
     (OpenLoop, {}),
     (MPC, {}),
     (Optimum, {}),
@@ -99,6 +101,6 @@ def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, orac
     return names
 
 
-__all__ = ["BASELINES", "ORACLES", "REGISTERED", "registered_name", "make", "applicable", "Controller", "EnvInfo", "describe_env",
-           "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback", "OpenLoop", "Optimum", "BestReturn",
-           "MPC", "Reference"]
+__all__ = ["BASELINES", "ORACLES", "REGISTERED", "registered_name", "make", "applicable", "Controller", "EnvInfo",
+           "describe_env", "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback",
+           "TunedPIModalVelocityFeedback", "OpenLoop", "Optimum", "BestReturn", "MPC", "Reference"]

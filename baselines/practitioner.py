@@ -60,6 +60,23 @@ class PIModalVelocityFeedback(Controller):
         return torque, voltage
 
 
+class TunedPIModalVelocityFeedback(PIModalVelocityFeedback):
+    """``pi-dvf`` with its speed loop tuned for the nominal free crank: bandwidth 80 rad/s,
+    damping 0.6, the best return of a grid of bandwidths (20-120 rad/s) and dampings
+    (0.3-1.4) on the tuning episodes (seeds 2000-2009). The higher gains hold the speed far
+    better on the nominal plant and tolerate a step of action delay worse than the defaults
+    (docs/training.md). Free crank only: at constant speed the speed loop does not run and
+    this is ``pi-dvf``."""
+
+    name = "pi-dvf-tuned"
+    supports = (False,)
+
+    def __init__(self, env, env_kwargs=None, *, nominal_params=None, speed_bandwidth: float = 80.0,
+                 speed_damping: float = 0.6, added_damping: float = 0.5):
+        super().__init__(env, env_kwargs, nominal_params=nominal_params, speed_bandwidth=speed_bandwidth,
+                         speed_damping=speed_damping, added_damping=added_damping)
+
+
 class OpenLoop(Controller):
     """The floor: a constant motor torque and zero voltage.
 

@@ -195,10 +195,17 @@ def test_saturated_fl_keeps_the_crank_linearized():
 def test_pi_dvf_holds_the_speed_better_than_open_loop():
     env = gym.make(V0)
     err = {}
-    for name in ("pi-dvf", "open-loop"):
+    for name in ("pi-dvf-tuned", "pi-dvf", "open-loop"):
         infos, *_ = run_steps(baselines.make(name, env), env, 300)
         err[name] = np.sqrt(np.mean((col(infos, "theta_dot") - env.unwrapped.omega_ref_rad_s) ** 2)) / env.unwrapped.omega_ref_rad_s
-    assert err["pi-dvf"] < 0.1 < 0.2 < err["open-loop"]
+    assert err["pi-dvf-tuned"] < err["pi-dvf"] / 4 and err["pi-dvf"] < 0.1 < 0.2 < err["open-loop"]
+
+
+def test_the_tuned_pi_is_pi_dvf_with_its_gains_on_the_free_crank_only():
+    tuned, plain = baselines.make("pi-dvf-tuned", V0), baselines.make("pi-dvf", V0, speed_bandwidth=80,
+                                                                     speed_damping=0.6)
+    assert (tuned.kp, tuned.ki, tuned.velocity_gain) == (plain.kp, plain.ki, plain.velocity_gain)
+    assert "pi-dvf-tuned" in baselines.applicable(V0) and "pi-dvf-tuned" not in baselines.applicable(CS)
 
 
 # ----- the predict protocol --------------------------------------------------------------
