@@ -29,7 +29,9 @@ def test_the_readme_is_short_and_its_test_line_is_what_ci_runs():
 
 
 @pytest.mark.parametrize("block,source", [("headline", "docs/results/headline.md"),
-                                          ("speed range", "docs/results/frequency_response_constant_speed/speed_range.md")])
+                                          ("speed range", "docs/results/frequency_response_constant_speed/speed_range.md"),
+                                          ("free-crank speed range",
+                                           "docs/results/frequency_response_slidercrank/speed_range.md")])
 def test_the_readme_tables_are_the_generated_ones(block, source):
     generated = (ROOT / source).read_text()
     table = _block(README, block)
