@@ -4,6 +4,7 @@ episode statistics, parallel evaluation, seed determinism, and the SB3 VecEnv op
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -45,13 +46,28 @@ def test_native_is_the_default_and_a_run_records_its_throughput(tmp_path):
     for algo in ("ppo", "sac", "tqc", "crossq"):
         assert resolve_config(algo, V0)["vec_env"] == "native"
     cfg = resolve_config("ppo", V0)
-    assert (cfg["n_envs"], cfg["total_timesteps"], cfg["hyperparams"]["learning_rate"]) == (256, 4_000_000, 1e-3)
-    specialist = resolve_config("ppo", CS)  # at constant speed: more gradient steps per sample (agents/configs/ppo.json)
-    assert (specialist["n_envs"], specialist["total_timesteps"], specialist["hyperparams"]["n_epochs"]) == (8, 1_000_000,
-                                                                                                           10)
-    hyper = cfg["hyperparams"]
-    assert (hyper["n_steps"], hyper["batch_size"], hyper["n_epochs"]) == (64, 4096, 5)
-    assert hyper["policy_kwargs"]["log_std_init"] == -3
+    assert cfg["n_envs"] == 256 and resolve_config("ppo", CS)["n_envs"] == 8
+    # the SliderCrank-v0 block is the committed study's best trial with the study's budget (the
+    # study's own evaluation and checkpoint periods aside)
+    study = Path(__file__).resolve().parents[1] / "docs" / "results" / "tune" / "ppo_slidercrank_local"
+    assert cfg["total_timesteps"] == json.loads((study / "spec.json").read_text())["total_timesteps"]
+
+    def leaves(block, prefix=""):
+        for key, value in block.items():
+            if isinstance(value, dict) and key != "net_arch":
+                yield from leaves(value, f"{prefix}{key}.")
+            else:
+                yield prefix + key, value
+
+    def lookup(block, dotted):
+        for part in dotted.split("."):
+            block = block[part]
+        return block
+
+    best = json.loads((study / "best.json").read_text())["config"]
+    tuned = [key for key, _value in leaves(best) if key not in ("eval.freq", "checkpoint_freq")]
+    assert "hyperparams.learning_rate" in tuned and "normalize.norm_reward" in tuned
+    assert {key: lookup(cfg, key) for key in tuned} == {key: lookup(best, key) for key in tuned}
     run = _train(tmp_path, "run", steps=1024)
     meta = json.loads((run / "meta.json").read_text())
     assert meta["vec_env"] == "native" and meta["num_timesteps"] == 1024
