@@ -53,15 +53,14 @@ class BestReturnScale:
     """s(Ω) of the module doc for the episodes of ``gym.make(CONSTANT_SPEED, **env_kwargs)``."""
 
     def __init__(self, env_kwargs: Mapping[str, Any] | None = None, points: int = TABLE_POINTS):
-        from baselines.optimum import periodic_optimum
+        from baselines.optimum import PERIODIC_KEYS, PERIODIC_MAX_STEPS, periodic_optimum
 
         cfg = env_config(CONSTANT_SPEED, **dict(env_kwargs or {}))
         self.omega_1 = nominal_params(cfg).omega_1
         span = cfg["omega_ref_range"] or (cfg["omega_ref"], cfg["omega_ref"])
         self.speeds = np.unique(np.linspace(float(span[0]), float(span[1]), points))
-        kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k in ("params", "ideal_actuators", "dt",
-                                                                             "reward_weights")}
-        best = [periodic_optimum(float(om), kwargs, max_steps=400, objective="return")["return_per_episode"]
+        kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k in PERIODIC_KEYS}
+        best = [periodic_optimum(float(om), kwargs, max_steps=PERIODIC_MAX_STEPS, objective="return")["return_per_episode"]
                 for om in self.speeds]
         self.log_scale = np.log(np.maximum(np.abs(best), FLOOR) / DEFAULT_EPISODE_STEPS)
 
@@ -74,9 +73,9 @@ class BestReturnScale:
 class ScaledRewardVecEnv(VecEnvWrapper):
     """SB3 VecEnv wrapper: each env's reward divided by ``scale`` at its episode's speed.
 
-    The speed of each env's running episode is read at the reset and after every step
-    (where SB3's done envs already hold their next episode), so a step's reward is scaled
-    at the speed of the episode it belongs to. ``scale=None`` passes the rewards through:
+    The speed of each env's running episode is read at the reset and after each step for
+    the done envs (which SB3 has reset onto their next episode), so a step's reward is
+    scaled at the speed of the episode it belongs to. ``scale=None`` passes the rewards through:
     the evaluation envs of a training carry the wrapper unscaled, because SB3 synchronizes
     the normalization of two envs only through the same chain of wrappers."""
 
@@ -85,11 +84,13 @@ class ScaledRewardVecEnv(VecEnvWrapper):
         self.scale = scale
         self._per_env = np.ones(self.num_envs)
 
-    def _read_speeds(self) -> None:
+    def _read_speeds(self, index: np.ndarray | None = None) -> None:
+        """The scale of the running episode of the envs ``index`` (default all)."""
         if self.scale is None:
             return
-        speeds = np.asarray(self.venv.get_attr("omega_ref_rad_s"), dtype=np.float64).reshape(self.num_envs)
-        self._per_env = self.scale(speeds)
+        index = np.arange(self.num_envs) if index is None else index
+        speeds = np.asarray(self.venv.get_attr("omega_ref_rad_s", indices=index.tolist()), dtype=np.float64)
+        self._per_env[index] = self.scale(speeds.reshape(index.size))
 
     def reset(self):
         obs = self.venv.reset()
@@ -99,7 +100,8 @@ class ScaledRewardVecEnv(VecEnvWrapper):
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
         rewards = (rewards / self._per_env).astype(rewards.dtype)
-        self._read_speeds()
+        if dones.any():  # only a new episode has a new speed
+            self._read_speeds(np.flatnonzero(dones))
         return obs, rewards, dones, infos
 
 

@@ -135,6 +135,12 @@ def _polish(H: np.ndarray, r: np.ndarray, v: np.ndarray, max_rounds: int = 50) -
 #: deflection), or "return", the task's per-step cost (vibration, effort and rate with the env's
 #: ``reward_weights``: the best return).
 OBJECTIVES = ("rms", "return")
+#: The task options the periodic problem (:func:`periodic_optimum`) depends on.
+PERIODIC_KEYS = ("params", "ideal_actuators", "dt", "reward_weights")
+#: Held voltages per cycle of the periodic optimum as the benchmark solves it: one crank
+#: period (its hold period then differs from dt by under dt / 2 per period, 0.1 % at
+#: Omega = 0.1) unless more periods fit in this many steps; the solve is cubic in it.
+PERIODIC_MAX_STEPS = 400
 
 
 @dataclass(frozen=True)

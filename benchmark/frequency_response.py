@@ -75,10 +75,6 @@ OPTIMUM_REFERENCE = "periodic optimum"
 BEST_RETURN_REFERENCE = "periodic best return"
 #: The free crank's yardstick of the return gap: the reference oracle's steady state.
 FREE_CRANK_REFERENCE = "reference"
-#: Held voltages per cycle of the periodic optimum: one crank period (its hold period then
-#: differs from dt by under dt / 2 per period, 0.1 % at Omega = 0.1) unless more periods fit
-#: in this many steps; the solve is cubic in it.
-OPTIMUM_MAX_STEPS = 400
 #: Bottom of the figure's deflection axes [mm]; the exact values are in the CSV and JSON.
 PLOT_FLOOR_MM = 0.01
 COLUMNS = ("policy", "kind", "env", "omega_ratio", "omega_ref_rad_s", "return_per_episode", "return_gap_pct",
@@ -331,18 +327,18 @@ def optimum_reference(env_id: str, env_kwargs: dict, ratios: np.ndarray,
     the imposed speed."""
     from tqdm.auto import tqdm
 
-    from baselines.optimum import periodic_optimum
+    from baselines.optimum import PERIODIC_KEYS, PERIODIC_MAX_STEPS, periodic_optimum
 
     K = len(ratios)
     found = {name: {key: np.full(K, np.nan) for key in ("rms_w_mm", "peak_w_mm", "return_per_episode")}
              for name in (OPTIMUM_REFERENCE, BEST_RETURN_REFERENCE)}
-    kwargs = {k: v for k, v in env_kwargs.items() if k in ("params", "ideal_actuators", "dt", "reward_weights")}
+    kwargs = {k: v for k, v in env_kwargs.items() if k in PERIODIC_KEYS}
     if task_id(env_id) != CONSTANT_SPEED:
         kwargs.pop("reward_weights", None)  # the free crank's tracking term has no imposed-speed counterpart
     try:
         for i, om in enumerate(tqdm(ratios, desc="periodic optima", unit="speed", disable=not progress)):
             for name, objective in ((OPTIMUM_REFERENCE, "rms"), (BEST_RETURN_REFERENCE, "return")):
-                result = periodic_optimum(float(om), kwargs, max_steps=OPTIMUM_MAX_STEPS, objective=objective)
+                result = periodic_optimum(float(om), kwargs, max_steps=PERIODIC_MAX_STEPS, objective=objective)
                 for key, values in found[name].items():
                     values[i] = float(result[key])
     except ValueError as err:
@@ -516,7 +512,7 @@ def run(args: argparse.Namespace) -> int:
             notices.append(notice)
         if env_id != CONSTANT_SPEED:
             speeds = optimum_speeds(ratios, args.optimum_step)
-            speeds = speeds[(speeds >= SPEED_RANGE[0] - 1e-9) & (speeds <= SPEED_RANGE[1] + 1e-9)]
+            speeds = speeds[in_range(speeds)]
             if speeds.size:
                 curves.append(free_crank_reference(env_id, task_kwargs(env_kwargs), speeds, protocol,
                                                    not args.no_progress))
@@ -587,6 +583,14 @@ def sweep_entries(entries: list[PolicyEntry], env_id: str, ratios: np.ndarray, p
 
 #: The speed range of the generalists' training (and of the README's speed-range table), in omega_1.
 SPEED_RANGE = (0.1, 0.45)
+
+
+def in_range(ratios: np.ndarray, lo: float = SPEED_RANGE[0], hi: float = SPEED_RANGE[1]) -> np.ndarray:
+    """Mask of the speeds of ``ratios`` in [lo, hi] (ends included, to rounding)."""
+    ratios = np.asarray(ratios)
+    return (ratios >= lo - 1e-9) & (ratios <= hi + 1e-9)
+
+
 #: Below this best steady-state return the gap is read in %, above it in absolute return.
 SMALL_RETURN = -3.0
 
@@ -600,7 +604,7 @@ def speed_range_markdown(curves: list[Curve], yardstick: str = BEST_RETURN_REFER
     best = next((c for c in curves if c.name == yardstick), None)
     if best is None:
         return ""
-    inside = (best.omega_ratio >= lo - 1e-9) & (best.omega_ratio <= hi + 1e-9) & np.isfinite(best.return_per_episode)
+    inside = in_range(best.omega_ratio, lo, hi) & np.isfinite(best.return_per_episode)
     speeds = dict(zip(np.round(best.omega_ratio[inside], 6), best.return_per_episode[inside]))
     lines = [f"| policy | mean return gap [%] | worst return gap [%] (at Ω) | worst shortfall where R* > {SMALL_RETURN:g} "
              f"| failed speeds |", "|---|---|---|---|---|"]

@@ -12,7 +12,7 @@ pytest.importorskip("stable_baselines3")
 import agents.train as T  # noqa: E402
 from agents.reward_scale import FLOOR, BestReturnScale, ScaledRewardVecEnv  # noqa: E402
 from agents.sb3_vec_env import SliderCrankSB3VecEnv  # noqa: E402
-from baselines.optimum import periodic_optimum  # noqa: E402
+from baselines.optimum import PERIODIC_MAX_STEPS, periodic_optimum  # noqa: E402
 from benchmark.cli import main as cli  # noqa: E402
 
 CS = "SliderCrankConstantSpeed-v0"
@@ -27,7 +27,7 @@ def scale():
 def test_the_scale_is_the_best_return_per_step_held_at_the_floor(scale):
     omega_1 = scale.omega_1
     for om in scale.speeds:
-        best = periodic_optimum(float(om), max_steps=400, objective="return")["return_per_episode"]
+        best = periodic_optimum(float(om), max_steps=PERIODIC_MAX_STEPS, objective="return")["return_per_episode"]
         assert scale(np.array([om * omega_1]))[0] == pytest.approx(max(abs(best), FLOOR) / 500, rel=1e-12)
     assert scale(np.array([0.1 * omega_1]))[0] == pytest.approx(FLOOR / 500)  # |R*| ~ 0.2 there
     inside = scale(np.linspace(0.1, 0.45, 9) * omega_1)
