@@ -24,6 +24,9 @@ normalization, replay buffer, learning curve) to the same budget; the config mus
 saved one. SIGINT or SIGTERM saves a checkpoint at the next rollout boundary and exits with
 128 + the signal number.
 
+Schedules: ``"learning_rate"`` and ``"clip_range"`` may be RL Zoo's ``"lin_X"``, X decayed
+linearly to 0 over the run (:class:`LinearSchedule`).
+
 Generalists over a speed range: ``"reward_scale": "best_return"`` trains on the reward in
 units of the periodic best return at each episode's speed (:mod:`agents.reward_scale`); the
 evaluations read the task's reward.
@@ -68,6 +71,8 @@ TOP_KEYS = ("_doc", "algo", "env_id", "seed", "n_envs", "vec_env", "total_timest
 #: set by the trainer, not by a config
 OWN_ARGUMENTS = ("self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 POLICY_ARGUMENTS = ("self", "observation_space", "action_space", "lr_schedule")
+#: hyperparameters that take RL Zoo's "lin_X" (X decayed linearly to 0 over the run)
+SCHEDULABLE = ("learning_rate", "clip_range")
 RUN_OUTPUTS = ("meta.json", "model.zip", "vecnormalize.pkl", "evaluations.npz", "checkpoints", "tb")
 
 
@@ -209,6 +214,27 @@ def _policy_class(algo_class: type, cfg: dict, origin: dict) -> type:
     return algo_class.policy_aliases[policy]
 
 
+class LinearSchedule:
+    """RL Zoo's ``"lin_X"``: X at the start, 0 at the end (SB3 passes the remaining progress, 1 -> 0)."""
+
+    def __init__(self, initial: float):
+        self.initial = initial
+
+    def __call__(self, progress_remaining: float) -> float:
+        return progress_remaining * self.initial
+
+    @classmethod
+    def parse(cls, text: str) -> LinearSchedule:
+        head, _, number = text.partition("_")
+        try:
+            initial = float(number)
+        except ValueError:
+            initial = float("nan")
+        if head != "lin" or not np.isfinite(initial) or initial <= 0:
+            raise ValueError(f"a schedule is 'lin_X' with X a positive number, got {text!r}")
+        return cls(initial)
+
+
 def _positive_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
@@ -221,6 +247,12 @@ def _check_values(cfg: dict, source) -> None:
             raise ConfigError(f"{source(key)}: {key} must be a positive integer, got {value!r}")
     if cfg["vec_env"] not in VEC_ENVS:
         raise ConfigError(f"{source('vec_env')}: vec_env must be one of {list(VEC_ENVS)}, got {cfg['vec_env']!r}")
+    for key in SCHEDULABLE:
+        if isinstance(cfg["hyperparams"].get(key), str):
+            try:
+                LinearSchedule.parse(cfg["hyperparams"][key])
+            except ValueError as err:
+                raise ConfigError(f"{source('hyperparams.' + key)}: hyperparams.{key}: {err}") from None
     act = cfg["hyperparams"].get("policy_kwargs", {}).get("activation_fn")
     if act is not None and act not in ACTIVATIONS:
         key = "hyperparams.policy_kwargs.activation_fn"
@@ -659,6 +691,9 @@ def _build_model(cfg: dict, train_env, point: ResumePoint, seed: int, random_sta
         hyper = dict(cfg["hyperparams"])
         policy = hyper.pop("policy")
         hyper["policy_kwargs"] = _policy_kwargs(hyper.get("policy_kwargs", {}))
+        for key in SCHEDULABLE:
+            if isinstance(hyper.get(key), str):
+                hyper[key] = LinearSchedule.parse(hyper[key])
         return cls(policy, train_env, seed=seed, device="cpu", verbose=0, **hyper)
     model = cls.load(point.checkpoint.path(extension="zip"), device="cpu")
     model.set_env(train_env, force_reset=random_state is None)

@@ -71,6 +71,9 @@ def test_unknown_key_at_any_level_names_file_dotted_key_and_valid_keys(tmp_path,
     ({"env_kwargs": {"randomize": {"EX": [0.9, 1.1]}}}, "env_kwargs: randomize: 'EX'"),
     ({"residual": {"base": "optimum"}}, "residual: the baseline 'optimum' does not apply"),
     ({"hyperparams": []}, "hyperparams must be a JSON object"),
+    ({"hyperparams": {"learning_rate": "cos_1e-3"}}, "hyperparams.learning_rate: a schedule is 'lin_X'"),
+    ({"hyperparams": {"clip_range": "lin_-0.2"}}, "hyperparams.clip_range: a schedule is 'lin_X'"),
+    ({"hyperparams": {"learning_rate": "lin_nan"}}, "hyperparams.learning_rate: a schedule is 'lin_X'"),
 ])
 def test_invalid_values_name_the_parameter(tmp_path, capsys, no_envs, data, match):
     assert match in _error(tmp_path, capsys, data)
@@ -98,3 +101,19 @@ def test_the_command_line_exits_2_without_a_traceback(tmp_path):
 def test_the_python_api_raises_type_error_for_an_unknown_argument(tmp_path):
     with pytest.raises(TypeError, match="unexpected keyword argument 'timestep'"):
         T.train("ppo", "SliderCrank-v0", tmp_path, timestep=10)
+
+
+def test_a_linear_schedule_decays_to_zero_over_the_run(tmp_path):
+    data = {"n_envs": 4, "total_timesteps": 64, "eval": {"freq": 1000, "episodes": 1},
+            "hyperparams": {"n_steps": 16, "batch_size": 32, "n_epochs": 1, "learning_rate": "lin_1e-3",
+                            "clip_range": "lin_0.2"}}
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(data))
+    T.train("ppo", "SliderCrank-v0", tmp_path / "run", config_file=path, quiet=True)
+    from stable_baselines3 import PPO
+
+    model = PPO.load(tmp_path / "run" / "model.zip", device="cpu")
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3) and model.lr_schedule(0.25) == pytest.approx(2.5e-4)
+    assert model.clip_range(0.5) == pytest.approx(0.1)
+    assert model.policy.optimizer.param_groups[0]["lr"] < 1e-3
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["hyperparams"]["learning_rate"] == "lin_1e-3"

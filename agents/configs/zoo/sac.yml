@@ -5,7 +5,7 @@
 
 SliderCrank-v0:
   n_envs: 1
-  n_timesteps: 250000
+  n_timesteps: 40000
   normalize: "dict(norm_obs=True, norm_reward=False, clip_obs=10.0, gamma=0.99)"
   policy: 'MlpPolicy'
   learning_rate: !!float 0.00073
@@ -22,7 +22,7 @@ SliderCrank-v0:
 
 SliderCrankConstantSpeed-v0:
   n_envs: 1
-  n_timesteps: 100000
+  n_timesteps: 30000
   normalize: "dict(norm_obs=True, norm_reward=False, clip_obs=10.0, gamma=0.99)"
   policy: 'MlpPolicy'
   learning_rate: !!float 0.00073
