@@ -46,7 +46,7 @@ def test_native_is_the_default_and_a_run_records_its_throughput(tmp_path):
     for algo in ("ppo", "sac", "tqc", "crossq"):
         assert resolve_config(algo, V0)["vec_env"] == "native"
     cfg = resolve_config("ppo", V0)
-    assert cfg["n_envs"] == 256 and resolve_config("ppo", CS)["n_envs"] == 256
+    assert cfg["n_envs"] == 256 and resolve_config("ppo", CS)["n_envs"] == 8
     # the SliderCrank-v0 block is the committed study's best trial with the study's budget (the
     # study's own evaluation and checkpoint periods aside)
     study = Path(__file__).resolve().parents[1] / "docs" / "results" / "tune" / "ppo_slidercrank_local"
