@@ -84,9 +84,11 @@ SHIPPED = shipped_agents()
 
 
 def test_agents_are_shipped_for_both_envs_and_algorithms():
+    """PPO on both tasks, SAC at constant speed (SAC on SliderCrank-v0 is retired: docs/training.md)."""
     metas = [json.loads((shipped_run(p) / "meta.json").read_text()) for p in SHIPPED]
     found = {(m["algo"], m["env_id"].split(":")[-1]) for m in metas}
-    assert found >= {(a, e) for a in ("ppo", "sac") for e in ("SliderCrank-v0", "SliderCrankConstantSpeed-v0")}
+    assert found >= {("ppo", "SliderCrank-v0"), ("ppo", "SliderCrankConstantSpeed-v0"),
+                     ("sac", "SliderCrankConstantSpeed-v0")}
 
 
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import shlex
 import shutil
 from pathlib import Path
+
+import pytest
 
 from agents import catalog
 
@@ -28,3 +33,26 @@ def test_the_catalog_reads_each_agent_from_its_run_folders(tmp_path):
 
 def test_the_shipped_catalog_is_up_to_date():
     assert (TRAINED / "README.md").read_text() == catalog.markdown(TRAINED)
+
+
+@pytest.mark.parametrize("run", sorted(p.parent for p in TRAINED.glob("*/seed*/meta.json")),
+                         ids=lambda run: f"{run.parent.name}/{run.name}")
+def test_every_shipped_seed_is_its_command_on_the_committed_configs(run, monkeypatch):
+    """`slidercrank train --algo A --env ID --seed S` (plus the variant's --config or --residual)
+    resolves to the config the seed trained with: no step, env-count or hyperparameter override."""
+    pytest.importorskip("stable_baselines3")
+    from agents import train as T
+
+    parser = argparse.ArgumentParser()
+    T.configure_parser(parser)
+    words = shlex.split((run / "command.txt").read_text())
+    assert words[:2] == ["slidercrank", "train"]
+    args = parser.parse_args(words[2:])
+    assert args.timesteps is None and args.n_envs is None and args.residual_scale is None
+    monkeypatch.chdir(TRAINED.parents[1])
+    assert args.config is None or os.path.dirname(args.config) == "agents/configs"
+    overrides = {"residual": T._residual_arg(args)} if args.residual else None
+    resolved = T.resolve_config(args.algo, args.env, args.config, overrides)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["seed"] == args.seed
+    assert T.differing_keys(saved, resolved) == ["seed"]
