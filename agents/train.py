@@ -25,7 +25,7 @@ saved one. SIGINT or SIGTERM saves a checkpoint at the next rollout boundary and
 128 + the signal number.
 
 Schedules: ``"learning_rate"`` and ``"clip_range"`` may be RL Zoo's ``"lin_X"``, X decayed
-linearly to 0 over the run (:class:`LinearSchedule`).
+linearly to 0 over the run (SB3's ``LinearSchedule``).
 
 Generalists over a speed range: ``"reward_scale": "best_return"`` trains on the reward in
 units of the periodic best return at each episode's speed (:mod:`agents.reward_scale`); the
@@ -214,25 +214,16 @@ def _policy_class(algo_class: type, cfg: dict, origin: dict) -> type:
     return algo_class.policy_aliases[policy]
 
 
-class LinearSchedule:
-    """RL Zoo's ``"lin_X"``: X at the start, 0 at the end (SB3 passes the remaining progress, 1 -> 0)."""
-
-    def __init__(self, initial: float):
-        self.initial = initial
-
-    def __call__(self, progress_remaining: float) -> float:
-        return progress_remaining * self.initial
-
-    @classmethod
-    def parse(cls, text: str) -> LinearSchedule:
-        head, _, number = text.partition("_")
-        try:
-            initial = float(number)
-        except ValueError:
-            initial = float("nan")
-        if head != "lin" or not np.isfinite(initial) or initial <= 0:
-            raise ValueError(f"a schedule is 'lin_X' with X a positive number, got {text!r}")
-        return cls(initial)
+def schedule_start(text: str) -> float:
+    """X of RL Zoo's ``"lin_X"`` (a positive number), or ``ValueError``."""
+    head, _, number = text.partition("_")
+    try:
+        start = float(number)
+    except ValueError:
+        start = float("nan")
+    if head != "lin" or not np.isfinite(start) or start <= 0:
+        raise ValueError(f"a schedule is 'lin_X' with X a positive number, got {text!r}")
+    return start
 
 
 def _positive_int(value) -> bool:
@@ -250,7 +241,7 @@ def _check_values(cfg: dict, source) -> None:
     for key in SCHEDULABLE:
         if isinstance(cfg["hyperparams"].get(key), str):
             try:
-                LinearSchedule.parse(cfg["hyperparams"][key])
+                schedule_start(cfg["hyperparams"][key])
             except ValueError as err:
                 raise ConfigError(f"{source('hyperparams.' + key)}: hyperparams.{key}: {err}") from None
     act = cfg["hyperparams"].get("policy_kwargs", {}).get("activation_fn")
@@ -693,7 +684,9 @@ def _build_model(cfg: dict, train_env, point: ResumePoint, seed: int, random_sta
         hyper["policy_kwargs"] = _policy_kwargs(hyper.get("policy_kwargs", {}))
         for key in SCHEDULABLE:
             if isinstance(hyper.get(key), str):
-                hyper[key] = LinearSchedule.parse(hyper[key])
+                from stable_baselines3.common.utils import LinearSchedule
+
+                hyper[key] = LinearSchedule(schedule_start(hyper[key]), 0.0, 1.0)
         return cls(policy, train_env, seed=seed, device="cpu", verbose=0, **hyper)
     model = cls.load(point.checkpoint.path(extension="zip"), device="cpu")
     model.set_env(train_env, force_reset=random_state is None)
