@@ -20,6 +20,11 @@ and every result read the task's reward.
 
 ``R*`` is tabulated once per training on :data:`TABLE_POINTS` speeds across the config's
 ``omega_ref_range`` (or at its ``omega_ref``) and interpolated in log |R*|.
+
+On ``SliderCrank-v0``, which has no exact optimum, R*(Ω) is the prescribed-speed best return
+at the same speed and with the same rod, actuators and weights (no tracking term): the free
+crank's reference return has the same three orders of magnitude across the range and stays
+close to it (docs/training.md), and the scale only has to even the speeds out.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from slidercrank_env.envs.config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, env_config, nominal_params, task_id
+from slidercrank_env.envs.config import CONSTANT_SPEED, DEFAULT_EPISODE_STEPS, env_config, nominal_params
 
 #: The values of a config's ``reward_scale``: None (the task's reward) or the per-speed scale.
 REWARD_SCALES = (None, "best_return")
@@ -40,26 +45,26 @@ FLOOR = 3.0
 TABLE_POINTS = 15
 
 
-def check_reward_scale(value: Any, env_id: str) -> None:
-    """ValueError unless ``value`` is one of :data:`REWARD_SCALES` and applies to ``env_id``."""
+def check_reward_scale(value: Any) -> None:
+    """ValueError unless ``value`` is one of :data:`REWARD_SCALES`."""
     if value not in REWARD_SCALES:
         raise ValueError(f"reward_scale must be one of {list(REWARD_SCALES)}, got {value!r}")
-    if value is not None and task_id(env_id) != CONSTANT_SPEED:
-        raise ValueError(f"reward_scale {value!r} needs the periodic best return, which exists at prescribed crank "
-                         f"speed only ({CONSTANT_SPEED}), not on {task_id(env_id)}")
 
 
 class BestReturnScale:
-    """s(Ω) of the module doc for the episodes of ``gym.make(CONSTANT_SPEED, **env_kwargs)``."""
+    """s(Ω) of the module doc for the episodes of ``gym.make(env_id, **env_kwargs)``."""
 
-    def __init__(self, env_kwargs: Mapping[str, Any] | None = None, points: int = TABLE_POINTS):
+    def __init__(self, env_kwargs: Mapping[str, Any] | None = None, points: int = TABLE_POINTS, *,
+                 env_id: str = CONSTANT_SPEED):
         from baselines.optimum import PERIODIC_KEYS, PERIODIC_MAX_STEPS, periodic_optimum
 
-        cfg = env_config(CONSTANT_SPEED, **dict(env_kwargs or {}))
+        cfg = env_config(env_id, **dict(env_kwargs or {}))
         self.omega_1 = nominal_params(cfg).omega_1
         span = cfg["omega_ref_range"] or (cfg["omega_ref"], cfg["omega_ref"])
         self.speeds = np.unique(np.linspace(float(span[0]), float(span[1]), points))
         kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k in PERIODIC_KEYS}
+        if kwargs.get("reward_weights"):
+            kwargs["reward_weights"] = {k: w for k, w in kwargs["reward_weights"].items() if k != "tracking"}
         best = [periodic_optimum(float(om), kwargs, max_steps=PERIODIC_MAX_STEPS, objective="return")["return_per_episode"]
                 for om in self.speeds]
         self.log_scale = np.log(np.maximum(np.abs(best), FLOOR) / DEFAULT_EPISODE_STEPS)
@@ -110,4 +115,4 @@ def scaled_reward_vec_env(venv, cfg: dict, training: bool = True):
     ``training=False``, the wrapper without a scale)."""
     if cfg.get("reward_scale") is None:
         return venv
-    return ScaledRewardVecEnv(venv, BestReturnScale(cfg["env_kwargs"]) if training else None)
+    return ScaledRewardVecEnv(venv, BestReturnScale(cfg["env_kwargs"], env_id=cfg["env_id"]) if training else None)

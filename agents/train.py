@@ -255,7 +255,7 @@ def _check_values(cfg: dict, source) -> None:
         from .reward_scale import check_reward_scale
 
         try:
-            check_reward_scale(cfg["reward_scale"], cfg["env_id"])
+            check_reward_scale(cfg["reward_scale"])
         except ValueError as err:
             raise ConfigError(f"{source('reward_scale')}: {err}") from None
 

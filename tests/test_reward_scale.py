@@ -16,6 +16,7 @@ from baselines.optimum import PERIODIC_MAX_STEPS, periodic_optimum  # noqa: E402
 from benchmark.cli import main as cli  # noqa: E402
 
 CS = "SliderCrankConstantSpeed-v0"
+V0 = "SliderCrank-v0"
 RANGE = {"omega_ref_range": [0.1, 0.45]}
 
 
@@ -34,14 +35,16 @@ def test_the_scale_is_the_best_return_per_step_held_at_the_floor(scale):
     assert np.all(np.diff(inside) >= 0) and inside[-1] > 40 * inside[0]
 
 
-def test_each_reward_is_scaled_at_the_speed_of_its_own_episode(scale):
+@pytest.mark.parametrize("env_id, n_actions", [(CS, 1), (V0, 2)])
+def test_each_reward_is_scaled_at_the_speed_of_its_own_episode(scale, env_id, n_actions):
     """Short episodes, so that envs reset onto new speeds between steps."""
     kwargs = dict(num_envs=3, max_episode_steps=4, **RANGE)
-    raw, scaled = SliderCrankSB3VecEnv(CS, **kwargs), ScaledRewardVecEnv(SliderCrankSB3VecEnv(CS, **kwargs), scale)
+    raw = SliderCrankSB3VecEnv(env_id, **kwargs)
+    scaled = ScaledRewardVecEnv(SliderCrankSB3VecEnv(env_id, **kwargs), scale)
     for venv in (raw, scaled):
         venv.seed(7)
         venv.reset()
-    action = np.full((3, 1), 0.3, dtype=np.float32)
+    action = np.full((3, n_actions), 0.3, dtype=np.float32)
     seen = set()
     for _ in range(10):
         _obs, r_raw, done_raw, infos = raw.step(action)
@@ -53,16 +56,24 @@ def test_each_reward_is_scaled_at_the_speed_of_its_own_episode(scale):
     assert len(seen) > 3
 
 
-def test_config_refuses_the_scale_where_no_best_return_exists(tmp_path, capsys):
-    for data, text in (({"reward_scale": "best_return"}, "prescribed crank speed only"),
-                       ({"reward_scale": "relative"}, "reward_scale must be one of")):
-        path = tmp_path / "c.json"
-        path.write_text(json.dumps(data))
-        env = "SliderCrank-v0" if data["reward_scale"] == "best_return" else CS
-        rc = cli(["train", "--algo", "ppo", "--env", env, "--config", str(path), "--out", str(tmp_path / "r"),
-                  "--quiet"])
-        err = capsys.readouterr().err
-        assert rc == 2 and "reward_scale" in err and text in err
+def test_the_free_crank_is_scaled_by_the_prescribed_speed_best_return(scale):
+    free = BestReturnScale(RANGE, points=4, env_id=V0)
+    np.testing.assert_array_equal(free.speeds, scale.speeds)
+    np.testing.assert_array_equal(free.log_scale, scale.log_scale)
+    weights = {"vibration": 2.0, "tracking": 7.0}
+    heavier = BestReturnScale({**RANGE, "reward_weights": weights}, points=4, env_id=V0)
+    same = BestReturnScale({**RANGE, "reward_weights": {"vibration": 2.0}}, points=4)
+    np.testing.assert_array_equal(heavier.log_scale, same.log_scale)  # the tracking weight has no say
+    assert np.all(heavier.log_scale[scale.log_scale > np.log(FLOOR / 500)] >
+                  scale.log_scale[scale.log_scale > np.log(FLOOR / 500)])
+
+
+def test_config_refuses_an_unknown_scale(tmp_path, capsys):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"reward_scale": "relative"}))
+    rc = cli(["train", "--algo", "ppo", "--env", V0, "--config", str(path), "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "reward_scale" in err and "reward_scale must be one of" in err
 
 
 def test_a_scaled_training_runs_and_records_its_scale(tmp_path):
