@@ -54,6 +54,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -174,16 +175,17 @@ def _origins(block: dict, source: str, prefix: str = "", out: dict | None = None
     return out
 
 
-def resolve_config(algo: str, env_id: str, config_file: str | Path | None = None,
+def resolve_config(algo: str, env_id: str, config_file: str | Path | Sequence[str | Path] | None = None,
                    overrides: dict | None = None) -> dict:
-    """default block <- env-id block <- config file <- overrides (all plain JSON data), checked."""
+    """default block <- env-id block <- config file(s), in their order <- overrides (all plain
+    JSON data), checked."""
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
     short_id = task_id(env_id)
     shipped = CONFIG_DIR / f"{algo}.json"
     layers = [(str(shipped), *_config_blocks(read_json(shipped), str(shipped), short_id))]
-    if config_file is not None:
-        layers.append((str(config_file), *_config_blocks(read_json(config_file), str(config_file), short_id)))
+    for path in _config_files(config_file):
+        layers.append((str(path), *_config_blocks(read_json(path), str(path), short_id)))
     if overrides:
         layers.append(("overrides", *_config_blocks(overrides, "overrides", short_id)))
     cfg, origin = {}, {}
@@ -201,6 +203,12 @@ def resolve_config(algo: str, env_id: str, config_file: str | Path | None = None
     cfg.setdefault("vec_env", "native")
     _check_values(cfg, lambda key: origin.get(key, "config"))
     return cfg
+
+
+def _config_files(config_file: str | Path | Sequence[str | Path] | None) -> list[str | Path]:
+    if config_file is None:
+        return []
+    return [config_file] if isinstance(config_file, (str, Path)) else list(config_file)
 
 
 def _policy_class(algo_class: type, cfg: dict, origin: dict) -> type:
@@ -720,7 +728,8 @@ def train_continuing(algo: str, env_id: str, out_dir: str | Path, **kwargs) -> P
 
 
 def train(algo: str, env_id: str, out_dir: str | Path, seed: int = 0, timesteps: int | None = None,
-          n_envs: int | None = None, config_file: str | Path | None = None, torch_threads: int = 1,
+          n_envs: int | None = None, config_file: str | Path | Sequence[str | Path] | None = None,
+          torch_threads: int = 1,
           quiet: bool = False, command: str | None = None, overrides: dict | None = None,
           residual: dict | None = None, resume: bool = False, callback=None) -> Path:
     """Train one agent (or with ``resume`` continue the run in ``out_dir``); returns the run folder.
@@ -831,7 +840,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timesteps", type=int, default=None, help="total env steps (default: from the config)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--n-envs", type=int, default=None, help="parallel envs (default: from the config)")
-    parser.add_argument("--config", default=None, help="JSON file merged over agents/configs/ALGO.json")
+    parser.add_argument("--config", action="append", default=None, metavar="FILE",
+                        help="JSON file merged over agents/configs/ALGO.json; repeat to merge several in order "
+                             "(e.g. a residual recipe, then generalist.json)")
     parser.add_argument("--out", default=None, help="run folder (default runs/ENV_ALGO_sSEED)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its latest checkpoint (same options as the run)")

@@ -50,7 +50,7 @@ def test_every_shipped_seed_is_its_command_on_the_committed_configs(run, monkeyp
     args = parser.parse_args(words[2:])
     assert args.timesteps is None and args.n_envs is None and args.residual_scale is None
     monkeypatch.chdir(TRAINED.parents[1])
-    assert args.config is None or os.path.dirname(args.config) == "agents/configs"
+    assert all(os.path.dirname(path) == "agents/configs" for path in args.config or [])
     overrides = T._merged_overrides(None, T._residual_arg(args), args.timesteps, args.n_envs)
     resolved = T.resolve_config(args.algo, args.env, args.config, overrides)
     saved = json.loads((run / "config.json").read_text())

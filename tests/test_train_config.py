@@ -117,3 +117,22 @@ def test_a_linear_schedule_decays_to_zero_over_the_run(tmp_path):
     assert model.clip_range(0.5) == pytest.approx(0.1)
     assert model.policy.optimizer.param_groups[0]["lr"] < 1e-3
     assert json.loads((tmp_path / "run" / "config.json").read_text())["hyperparams"]["learning_rate"] == "lin_1e-3"
+
+
+def test_repeated_config_files_merge_in_their_order(tmp_path, capsys, no_envs):
+    configs = ROOT / "agents" / "configs"
+    both = T.resolve_config("ppo", "SliderCrank-v0", [configs / "residual_pi-dvf.json", configs / "generalist.json"])
+    residual = T.resolve_config("ppo", "SliderCrank-v0", configs / "residual_pi-dvf.json")
+    assert T.differing_keys(residual, both) == ["env_kwargs.omega_ref_range"]
+    assert both["env_kwargs"]["omega_ref_range"] == [0.1, 0.45] and both["residual"]["base"] == "pi-dvf"
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    first.write_text(json.dumps({"total_timesteps": 1000, "n_envs": 4}))
+    second.write_text(json.dumps({"total_timesteps": 2000}))
+    merged = T.resolve_config("ppo", "SliderCrank-v0", [first, second])
+    assert (merged["total_timesteps"], merged["n_envs"]) == (2000, 4)
+    assert T.resolve_config("ppo", "SliderCrank-v0", [second, first])["total_timesteps"] == 1000
+    second.write_text(json.dumps({"n_env": 8}))
+    rc = cli(["train", "--algo", "ppo", "--config", str(first), "--config", str(second), "--out",
+              str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{second}: unknown key 'n_env'" in err  # the file that holds the typo
