@@ -12,7 +12,7 @@ SliderCrank-v0:
   buffer_size: 300000
   batch_size: 256
   learning_starts: 2000
-  gamma: 0.98
+  gamma: 0.995
   train_freq: 1
   gradient_steps: 1
   policy_delay: 3
@@ -29,7 +29,7 @@ SliderCrankConstantSpeed-v0:
   buffer_size: 300000
   batch_size: 256
   learning_starts: 2000
-  gamma: 0.98
+  gamma: 0.995
   train_freq: 1
   gradient_steps: 1
   policy_delay: 3

@@ -12,7 +12,7 @@ SliderCrank-v0:
   buffer_size: 300000
   batch_size: 256
   learning_starts: 2000
-  gamma: 0.98
+  gamma: 0.995
   tau: 0.02
   train_freq: 8
   gradient_steps: 8
@@ -30,7 +30,7 @@ SliderCrankConstantSpeed-v0:
   buffer_size: 300000
   batch_size: 256
   learning_starts: 2000
-  gamma: 0.98
+  gamma: 0.995
   tau: 0.02
   train_freq: 8
   gradient_steps: 8
