@@ -46,9 +46,22 @@ def algorithm_class(name: str) -> type:
     return getattr(module, class_name)
 
 
+#: A channel whose squared deviations from its mean summed over all of training (``VecNormalize``'s
+#: running variance times its count) stay below this never moved: it is held (see NormalizedPolicy).
+HELD_CHANNEL_SUM_SQ = 1e-3
+
+
 @dataclass
 class NormalizedPolicy:
-    """An SB3 model plus its frozen observation normalization."""
+    """An SB3 model plus its frozen observation normalization.
+
+    ``held`` marks the channels that were constant in training (the crank speed at a
+    prescribed speed, ω_ref for a one-speed agent): they normalize to their training
+    value, 0. ``VecNormalize`` divides such a channel by its floor standard deviation
+    sqrt(epsilon) = 1e-4, so sensor noise of 0.001 on it would reach the network 10⁴ times
+    larger (clipped to ``clip_obs``), and another speed would read as far out of range: the
+    policy learned nothing from the channel, so its deviations are not passed on.
+    """
 
     model: Any
     obs_mean: np.ndarray | None
@@ -56,6 +69,19 @@ class NormalizedPolicy:
     clip_obs: float
     epsilon: float
     meta: dict
+    held: np.ndarray | None = None
+
+    @classmethod
+    def from_vec_normalize(cls, model: Any, vecnorm: Any, meta: dict) -> NormalizedPolicy:
+        """The policy of ``model`` with the statistics of a ``VecNormalize`` (or none)."""
+        if vecnorm is None:
+            return cls(model, None, None, 10.0, 1e-8, meta)
+        mean = var = held = None
+        if vecnorm.norm_obs:
+            rms = vecnorm.obs_rms
+            mean, var = rms.mean.astype(np.float32).copy(), rms.var.astype(np.float32).copy()
+            held = np.asarray(rms.var * rms.count < HELD_CHANNEL_SUM_SQ)
+        return cls(model, mean, var, float(vecnorm.clip_obs), float(vecnorm.epsilon), meta, held)
 
     @property
     def env_id(self) -> str:
@@ -74,6 +100,8 @@ class NormalizedPolicy:
         if self.obs_mean is None:
             return obs
         out = (obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon)
+        if self.held is not None:
+            out = np.where(self.held, np.float32(0.0), out)
         return np.clip(out, -self.clip_obs, self.clip_obs).astype(np.float32)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
@@ -134,19 +162,14 @@ def load_agent(path: str | Path):
 
     torch.set_num_threads(1)
     model = algorithm_class(algo).load(folder / "model.zip", device="cpu")
-    mean = var = None
-    clip, eps = 10.0, 1e-8
+    vecnorm = None
     norm_path = folder / "vecnormalize.pkl"
     if norm_path.is_file():
         with open(norm_path, "rb") as fh:
             vecnorm = pickle.load(fh)
-        if vecnorm.norm_obs:
-            mean = vecnorm.obs_rms.mean.astype(np.float32)
-            var = vecnorm.obs_rms.var.astype(np.float32)
-        clip, eps = float(vecnorm.clip_obs), float(vecnorm.epsilon)
     given = Path(path).parent if Path(path).suffix == ".zip" else Path(path)
     meta.setdefault("name", given.name if given != folder else folder.name)
-    agent = NormalizedPolicy(model, mean, var, clip, eps, meta)
+    agent = NormalizedPolicy.from_vec_normalize(model, vecnorm, meta)
     if meta.get("residual") is None:
         return agent
     from .residual import ResidualPolicy, ResidualSpec

@@ -430,16 +430,8 @@ def _live_policy(model, cfg: dict):
     current VecNormalize statistics; with the base controller for a residual agent)."""
     from agents.policy import NormalizedPolicy
 
-    vecnorm = model.get_vec_normalize_env()
-    mean = var = None
-    clip, eps = 10.0, 1e-8
-    if vecnorm is not None:
-        if vecnorm.norm_obs:
-            mean = vecnorm.obs_rms.mean.astype("float32").copy()
-            var = vecnorm.obs_rms.var.astype("float32").copy()
-        clip, eps = float(vecnorm.clip_obs), float(vecnorm.epsilon)
     meta = {"algo": cfg["algo"], "env_id": cfg["env_id"], "env_kwargs": cfg["env_kwargs"], "name": "tuning"}
-    agent = NormalizedPolicy(model, mean, var, clip, eps, meta)
+    agent = NormalizedPolicy.from_vec_normalize(model, model.get_vec_normalize_env(), meta)
     if cfg.get("residual") is None:
         return agent
     from agents.residual import ResidualPolicy, ResidualSpec

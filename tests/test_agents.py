@@ -107,3 +107,33 @@ def test_shipped_agent_beats_the_open_loop(folder):
         assert mean(trained, "rms_w_mm") < mean(floor, "rms_w_mm")
     else:
         assert mean(trained, "speed_err_pct") < mean(floor, "speed_err_pct")
+
+
+def test_a_channel_constant_in_training_is_held_at_its_training_value():
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    from agents.policy import NormalizedPolicy
+
+    class Stats:
+        norm_obs, clip_obs, epsilon = True, 10.0, 1e-8
+        obs_rms = RunningMeanStd(shape=(3,))
+
+    rng = np.random.default_rng(0)
+    batch = np.column_stack([rng.normal(0, 1, 5000), np.full(5000, 0.4), rng.normal(0, 1e-2, 5000)])
+    Stats.obs_rms.update(batch)
+    policy = NormalizedPolicy.from_vec_normalize(None, Stats(), {})
+    assert policy.held.tolist() == [False, True, False]
+    noisy = batch[:3] + np.array([0.0, 1e-3, 0.0])
+    np.testing.assert_array_equal(policy.normalize(noisy)[:, 1], 0.0)
+    np.testing.assert_array_equal(policy.normalize(noisy)[:, [0, 2]], policy.normalize(batch[:3])[:, [0, 2]])
+    assert np.abs(policy.normalize(batch[:3])[:, 2]).max() > 1e-2  # a small but varying channel is not held
+
+
+def test_encoder_noise_on_the_prescribed_speed_does_not_derail_the_constant_speed_sac():
+    """At a prescribed speed the encoder channel never moves in training; its noise must not reach
+    the network at VecNormalize's 1e4 gain."""
+    agent = load_agent(Path(__file__).parents[1] / "agents" / "trained" / "sac_constant_speed")
+    seeds = E.default_seeds(2)
+    clean = E.evaluate(agent, agent.env_id, {}, seeds=seeds).summary()["return"]["mean"]
+    noisy = E.evaluate(agent, agent.env_id, {"obs_noise": 0.005}, seeds=seeds).summary()["return"]["mean"]
+    assert noisy > 1.05 * clean  # returns are negative: at most 5 % worse
