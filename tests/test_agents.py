@@ -110,18 +110,18 @@ def test_shipped_agent_beats_the_open_loop(folder):
 
 
 def test_a_channel_constant_in_training_is_held_at_its_training_value():
+    from types import SimpleNamespace
+
     from stable_baselines3.common.running_mean_std import RunningMeanStd
 
     from agents.policy import NormalizedPolicy
 
-    class Stats:
-        norm_obs, clip_obs, epsilon = True, 10.0, 1e-8
-        obs_rms = RunningMeanStd(shape=(3,))
-
     rng = np.random.default_rng(0)
     batch = np.column_stack([rng.normal(0, 1, 5000), np.full(5000, 0.4), rng.normal(0, 1e-2, 5000)])
-    Stats.obs_rms.update(batch)
-    policy = NormalizedPolicy.from_vec_normalize(None, Stats(), {})
+    stats = RunningMeanStd(shape=(3,))
+    stats.update(batch)
+    vecnorm = SimpleNamespace(norm_obs=True, clip_obs=10.0, epsilon=1e-8, obs_rms=stats)
+    policy = NormalizedPolicy.from_vec_normalize(None, vecnorm, {})
     assert policy.held.tolist() == [False, True, False]
     noisy = batch[:3] + np.array([0.0, 1e-3, 0.0])
     np.testing.assert_array_equal(policy.normalize(noisy)[:, 1], 0.0)
