@@ -36,7 +36,7 @@ def row(folder: Path) -> dict:
     return {
         "agent": folder.name, "algo": first["algo"], "env": first["env_id"].split(":")[-1],
         "env_kwargs": json.dumps(first.get("env_kwargs", {}), sort_keys=True),
-        "residual": (first.get("residual") or {}).get("base", ""), "seeds": len(runs),
+        "residual": _residual_base(first.get("residual")), "seeds": len(runs),
         "shipped": shipped_run(folder).name if len(runs) > 1 else folder.name,
         "timesteps": _span([m["total_timesteps"] for m in metas], "{:,}"),
         "wall_min": _span([m["wall_time_s"] / 60 for m in metas], "{:.1f}"),
@@ -44,6 +44,14 @@ def row(folder: Path) -> dict:
         "commits": sorted({m.get("git_commit", "unknown")[:12] for m in metas}),
         "command": _seed_pattern(commands[0], first["seed"]) if commands else "",
     }
+
+
+def _residual_base(spec: dict | None) -> str:
+    """The baseline a residual agent corrects, with the options it was built with."""
+    if not spec:
+        return ""
+    options = ", ".join(f"{key} {value:g}" for key, value in sorted((spec.get("base_options") or {}).items()))
+    return f"{spec['base']} ({options})" if options else spec["base"]
 
 
 def _seed_pattern(command: str, seed: int) -> str:

@@ -31,6 +31,17 @@ def test_the_catalog_reads_each_agent_from_its_run_folders(tmp_path):
     assert "| `agent` |" in page and page.count("\n| `") == 1 and "`slidercrank train" in page
 
 
+def test_a_residual_agent_shows_the_baseline_it_corrects_and_its_options(tmp_path):
+    run = tmp_path / "agent"
+    shutil.copytree(TRAINED / "ppo_slidercrank" / "seed0", run)
+    meta = json.loads((run / "meta.json").read_text())
+    spec = {"base": "pi-dvf", "scale": [0.2, 1.0], "base_options": {"speed_bandwidth": 80, "added_damping": 0.0}}
+    (run / "meta.json").write_text(json.dumps({**meta, "residual": spec}))
+    assert catalog.row(run)["residual"] == "pi-dvf (added_damping 0, speed_bandwidth 80)"
+    (run / "meta.json").write_text(json.dumps({**meta, "residual": {"base": "fl", "scale": 0.5}}))
+    assert catalog.row(run)["residual"] == "fl"
+
+
 def test_the_shipped_catalog_is_up_to_date():
     assert (TRAINED / "README.md").read_text() == catalog.markdown(TRAINED)
 
