@@ -4,6 +4,7 @@ residual training through the CLI writes a run that loads back as one policy."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -87,6 +88,20 @@ def test_observation_carries_the_base_action_when_asked():
     np.testing.assert_array_equal(obs[-2:], with_base.base_action)
     assert plain.observation_space == plain.env.observation_space
     assert with_base.action_space.shape == (2,) and float(with_base.action_space.high[0]) == 1.0
+
+
+def test_the_pi_recipe_leaves_the_whole_voltage_to_the_agent():
+    """agents/configs/residual_pi.json: its base holds the speed with torque and applies no voltage."""
+    recipe = json.loads((Path(__file__).resolve().parents[1] / "agents/configs/residual_pi.json").read_text())
+    wrapper = ResidualActionWrapper(gym.make(V0), **recipe["residual"])
+    _, voltage = _wrapper_rollout(wrapper, 1000, lambda obs: np.zeros(2, dtype=np.float32), steps=200)
+    torques = []
+    wrapper.reset(seed=1000)
+    for _ in range(50):
+        torques.append(float(wrapper.base_action[0]))
+        wrapper.step(np.zeros(2, dtype=np.float32))
+    assert np.all(voltage == 0.0) and np.ptp(torques) > 0.01
+    wrapper.close()
 
 
 def test_spec_validation():
