@@ -85,7 +85,8 @@ def load_policy(spec: str, env_id: str | None = None, env_kwargs: dict | None = 
     import baselines
 
     if spec not in baselines.BASELINES:
-        raise ValueError(f"policy must be one of {sorted(baselines.BASELINES)} or a PATH.zip, got {spec!r}")
+        raise ValueError(f"policy must be one of {sorted(baselines.BASELINES)}, a run folder, an agent folder of "
+                         f"seed runs (agents/trained/NAME) or a PATH.zip, got {spec!r}{_shipped_hint(spec)}")
     env_id = env_id or default_env(spec)
     kwargs = dict(env_kwargs or {})
     return baselines.make(spec, env_id, kwargs, **dict(options or {})), spec, env_id, kwargs
@@ -199,3 +200,9 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def _shipped_hint(spec: str) -> str:
+    from agents.catalog import TRAINED
+
+    return f"; the shipped agent is {TRAINED.relative_to(TRAINED.parents[1]) / spec}" if (TRAINED / spec).is_dir() else ""

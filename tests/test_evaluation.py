@@ -175,8 +175,11 @@ def test_cli_evaluate_and_compare(tmp_path, capsys):
     assert (out2 / f"time_histories_{CS}_real.png").is_file()
     with pytest.raises(ValueError, match="policies"):
         compare.plan(["smc-sign"], [V0], ["real"], {})
-    with pytest.raises(ValueError, match="policy"):
+    with pytest.raises(ValueError, match="policy") as unknown:
         evaluate.load_policy("lqr")
+    assert "shipped agent" not in str(unknown.value)
+    with pytest.raises(ValueError, match="the shipped agent is agents/trained/ppo_slidercrank$"):
+        evaluate.load_policy("ppo_slidercrank")
     assert evaluate.main(["--policy", "lqr", "--episodes", "1", "--no-progress"]) == 2
     assert "error: policy must be one of" in capsys.readouterr().err
 
