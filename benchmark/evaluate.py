@@ -35,6 +35,12 @@ def is_agent_spec(spec: str) -> bool:
     return spec.endswith(".zip") or (p.is_dir() and ((p / "model.zip").is_file() or bool(seed_runs(p))))
 
 
+def _shipped_hint(spec: str) -> str:
+    from agents.catalog import TRAINED
+
+    return f"; the shipped agent is agents/trained/{spec}" if (TRAINED / spec).is_dir() else ""
+
+
 def default_env(spec: str) -> str:
     """The task a baseline was designed for (SMC and the exact oracles: constant speed), else SliderCrank-v0."""
     constant_speed = spec.startswith("smc") or spec in ("optimum", "best-return")
@@ -200,9 +206,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-
-
-def _shipped_hint(spec: str) -> str:
-    from agents.catalog import TRAINED
-
-    return f"; the shipped agent is {TRAINED.relative_to(TRAINED.parents[1]) / spec}" if (TRAINED / spec).is_dir() else ""

@@ -94,13 +94,12 @@ def test_the_pi_recipe_leaves_the_whole_voltage_to_the_agent():
     """agents/configs/residual_pi.json: its base holds the speed with torque and applies no voltage."""
     recipe = json.loads((Path(__file__).resolve().parents[1] / "agents/configs/residual_pi.json").read_text())
     wrapper = ResidualActionWrapper(gym.make(V0), **recipe["residual"])
-    _, voltage = _wrapper_rollout(wrapper, 1000, lambda obs: np.zeros(2, dtype=np.float32), steps=200)
-    torques = []
     wrapper.reset(seed=1000)
-    for _ in range(50):
+    torques, voltages = [], []
+    for _ in range(200):
         torques.append(float(wrapper.base_action[0]))
-        wrapper.step(np.zeros(2, dtype=np.float32))
-    assert np.all(voltage == 0.0) and np.ptp(torques) > 0.01
+        voltages.append(wrapper.step(np.zeros(2, dtype=np.float32))[4]["voltage"])
+    assert np.all(np.array(voltages) == 0.0) and np.ptp(torques) > 0.01
     wrapper.close()
 
 
