@@ -9,7 +9,8 @@ training with K + 1 seeds); where one model stands for the folder, it is the *me
 environment observations exactly as during training, so the generic evaluator can run it
 beside the baselines. A residual agent (``meta.json`` holds a ``"residual"`` spec, see
 :mod:`agents.residual`) comes back as a :class:`~agents.residual.ResidualPolicy`: the base
-controller rebuilt from the spec plus the agent's correction.
+controller rebuilt from the spec plus the agent's correction; a time-feature agent
+(``meta.json``'s ``"time_feature"``, :mod:`agents.time_feature`) counts its episode's steps.
 """
 
 from __future__ import annotations
@@ -169,7 +170,18 @@ def load_agent(path: str | Path):
             vecnorm = pickle.load(fh)
     given = Path(path).parent if Path(path).suffix == ".zip" else Path(path)
     meta.setdefault("name", given.name if given != folder else folder.name)
-    agent = NormalizedPolicy.from_vec_normalize(model, vecnorm, meta)
+    return as_policy(NormalizedPolicy.from_vec_normalize(model, vecnorm, meta))
+
+
+def as_policy(agent: NormalizedPolicy):
+    """The policy on the env's observations that ``agent`` (trained as its ``meta`` says) is
+    part of: itself, with its episode's step count for a time-feature agent, inside the
+    base controller for a residual agent."""
+    meta = agent.meta
+    if meta.get("time_feature"):
+        from .time_feature import TimeFeaturePolicy
+
+        agent = TimeFeaturePolicy(agent)
     if meta.get("residual") is None:
         return agent
     from .residual import ResidualPolicy, ResidualSpec

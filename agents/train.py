@@ -31,6 +31,11 @@ Generalists over a speed range: ``"reward_scale": "best_return"`` trains on the 
 units of the periodic best return at each episode's speed (:mod:`agents.reward_scale`); the
 evaluations read the task's reward.
 
+The time left: ``"time_feature": true`` appends the fraction of the episode left to the
+agent's observation and makes the time limit terminal for the learner
+(:mod:`agents.time_feature`); it is stored in ``meta.json``, and the loaded agent counts
+its episode's steps itself.
+
 Residual RL (``--residual NAME``, :mod:`agents.residual`): the agent learns a correction
 added to the baseline NAME's action; the spec (base, scale, observation of the base action)
 is stored as ``"residual"`` in ``config.json`` and ``meta.json``, from which
@@ -68,7 +73,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 VEC_ENVS = ("native", "dummy", "subproc")
 TOP_KEYS = ("_doc", "algo", "env_id", "seed", "n_envs", "vec_env", "total_timesteps", "normalize", "env_kwargs",
-            "eval", "checkpoint_freq", "hyperparams", "residual", "reward_scale")
+            "eval", "checkpoint_freq", "hyperparams", "residual", "reward_scale", "time_feature")
 #: set by the trainer, not by a config
 OWN_ARGUMENTS = ("self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 POLICY_ARGUMENTS = ("self", "observation_space", "action_space", "lr_schedule")
@@ -266,6 +271,9 @@ def _check_values(cfg: dict, source) -> None:
             check_reward_scale(cfg["reward_scale"])
         except ValueError as err:
             raise ConfigError(f"{source('reward_scale')}: {err}") from None
+    if not isinstance(cfg.get("time_feature", False), bool):
+        raise ConfigError(f"{source('time_feature')}: time_feature must be true or false, "
+                          f"got {cfg['time_feature']!r}")
 
 
 def _check_env_kwargs(cfg: dict, source: str) -> None:
@@ -339,12 +347,17 @@ def package_version() -> str:
 # ----- environments ------------------------------------------------------------------------
 def make_envs(cfg: dict, seed: int, n_envs: int, training: bool, vec_env: str | None = None):
     """SB3 VecEnv of ``n_envs`` monitored envs of ``vec_env`` kind (default the config's),
-    with the residual action if the config has a ``residual`` spec and, for training, the
-    config's ``reward_scale`` (:mod:`agents.reward_scale`), in VecNormalize."""
+    with the residual action if the config has a ``residual`` spec, the time left if it asks
+    for the ``time_feature`` and, for training, the config's ``reward_scale``
+    (:mod:`agents.reward_scale`), in VecNormalize."""
     from .reward_scale import scaled_reward_vec_env
 
     kind = vec_env or cfg["vec_env"]
     venv = _native_envs(cfg, n_envs) if kind == "native" else _gym_envs(cfg, n_envs, seed, kind)
+    if cfg.get("time_feature"):
+        from .time_feature import time_feature_vec_env
+
+        venv = time_feature_vec_env(venv)
     venv.seed(seed)
     return _normalized(scaled_reward_vec_env(venv, cfg, training), cfg, training)
 
@@ -789,6 +802,8 @@ def _finish(run_dir: Path, cfg: dict, model, train_env, point: ResumePoint, wall
         meta["resumed_from_step"] = point.steps  # wall_time_s and steps_per_s: the last part only
     if cfg.get("residual") is not None:
         meta["residual"] = cfg["residual"]
+    if cfg.get("time_feature"):
+        meta["time_feature"] = True
     write_learning_curve(run_dir)
     (run_dir / "meta.json").write_text(json.dumps(meta, indent=2))
 

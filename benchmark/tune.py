@@ -427,17 +427,12 @@ def trial_curve(trial_dir: Path, seeds, total: int, metric: str) -> list[tuple[i
 
 def _live_policy(model, cfg: dict):
     """The model being trained as a policy on raw observations (a NormalizedPolicy with the
-    current VecNormalize statistics; with the base controller for a residual agent)."""
-    from agents.policy import NormalizedPolicy
+    current VecNormalize statistics, as :func:`agents.policy.as_policy` of the config)."""
+    from agents.policy import NormalizedPolicy, as_policy
 
-    meta = {"algo": cfg["algo"], "env_id": cfg["env_id"], "env_kwargs": cfg["env_kwargs"], "name": "tuning"}
-    agent = NormalizedPolicy.from_vec_normalize(model, model.get_vec_normalize_env(), meta)
-    if cfg.get("residual") is None:
-        return agent
-    from agents.residual import ResidualPolicy, ResidualSpec
-
-    spec = ResidualSpec.from_dict(cfg["residual"])
-    return ResidualPolicy(agent, spec.controller(cfg["env_id"], cfg["env_kwargs"]), spec)
+    meta = {"algo": cfg["algo"], "env_id": cfg["env_id"], "env_kwargs": cfg["env_kwargs"], "name": "tuning",
+            "residual": cfg.get("residual"), "time_feature": cfg.get("time_feature", False)}
+    return as_policy(NormalizedPolicy.from_vec_normalize(model, model.get_vec_normalize_env(), meta))
 
 
 def _tuning_callback(run_dir: Path, task: str, every: int, seeds: list[int], metric: str,
