@@ -125,6 +125,9 @@ def test_repeated_config_files_merge_in_their_order(tmp_path, capsys, no_envs):
     residual = T.resolve_config("ppo", "SliderCrank-v0", configs / "residual_pi-dvf.json")
     assert T.differing_keys(residual, both) == ["env_kwargs.omega_ref_range"]
     assert both["env_kwargs"]["omega_ref_range"] == [0.1, 0.45] and both["residual"]["base"] == "pi-dvf"
+    on_pi = T.resolve_config("ppo", "SliderCrank-v0", [configs / "residual_pi-dvf.json", configs / "residual_pi.json"])
+    assert T.differing_keys(residual, on_pi) == ["residual.base_options.added_damping"]  # PPO's recipe, the PI's base
+    assert on_pi["residual"]["base_options"]["added_damping"] == 0.0
     first, second = tmp_path / "first.json", tmp_path / "second.json"
     first.write_text(json.dumps({"total_timesteps": 1000, "n_envs": 4}))
     second.write_text(json.dumps({"total_timesteps": 2000}))
