@@ -110,6 +110,29 @@ class NormalizedPolicy:
                                   deterministic=deterministic)
 
 
+class AgentWrapper:
+    """A policy built around a loaded agent (``self.agent``): it answers for the agent's
+    ``meta``, ``env_id``, ``env_kwargs`` and ``name``."""
+
+    agent: Any
+
+    @property
+    def meta(self) -> dict:
+        return self.agent.meta
+
+    @property
+    def env_id(self) -> str:
+        return self.agent.env_id
+
+    @property
+    def env_kwargs(self) -> dict:
+        return self.agent.env_kwargs
+
+    @property
+    def name(self) -> str:
+        return self.agent.name
+
+
 def seed_runs(folder: str | Path) -> list[Path]:
     """The run folders (model.zip + meta.json) directly inside ``folder``, sorted by their
     training seed (meta.json's ``seed``); empty if ``folder`` holds no seed runs."""

@@ -45,6 +45,8 @@ from gymnasium import spaces
 
 from slidercrank_env.errors import unexpected_keywords_message
 
+from .policy import AgentWrapper
+
 
 @dataclass(frozen=True)
 class ResidualSpec:
@@ -240,7 +242,7 @@ def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = N
     return ResidualVecEnv()
 
 
-class ResidualPolicy:
+class ResidualPolicy(AgentWrapper):
     """A trained residual agent with the base controller: one policy, SB3 ``predict`` protocol.
 
     ``agent`` is the loaded model (a :class:`~agents.policy.NormalizedPolicy`, which
@@ -255,22 +257,6 @@ class ResidualPolicy:
         self._low = np.asarray(info.action_low, dtype=np.float32)
         self._high = np.asarray(info.action_high, dtype=np.float32)
         self._scale = spec.scales(self._low.shape[0])
-
-    @property
-    def meta(self) -> dict:
-        return self.agent.meta
-
-    @property
-    def env_id(self) -> str:
-        return self.agent.env_id
-
-    @property
-    def env_kwargs(self) -> dict:
-        return self.agent.env_kwargs
-
-    @property
-    def name(self) -> str:
-        return self.agent.name
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float32)

@@ -29,6 +29,8 @@ from gymnasium import spaces
 
 from slidercrank_env.envs.config import DEFAULT_EPISODE_STEPS
 
+from .policy import AgentWrapper
+
 #: The episode length the feature counts down (the registered time limit).
 HORIZON = DEFAULT_EPISODE_STEPS
 
@@ -79,7 +81,7 @@ def time_feature_vec_env(venv):
     return TimeFeatureVecEnv()
 
 
-class TimeFeaturePolicy:
+class TimeFeaturePolicy(AgentWrapper):
     """A trained time-feature agent as one policy with the SB3 ``predict`` protocol.
 
     ``agent`` (a :class:`~agents.policy.NormalizedPolicy`) was trained on observations with the
@@ -89,22 +91,6 @@ class TimeFeaturePolicy:
 
     def __init__(self, agent: Any):
         self.agent = agent
-
-    @property
-    def meta(self) -> dict:
-        return self.agent.meta
-
-    @property
-    def env_id(self) -> str:
-        return self.agent.env_id
-
-    @property
-    def env_kwargs(self) -> dict:
-        return self.agent.env_kwargs
-
-    @property
-    def name(self) -> str:
-        return self.agent.name
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float32)
