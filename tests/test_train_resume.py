@@ -164,10 +164,12 @@ def test_tensorboard_events_hold_eval_returns_and_steps_per_second(uninterrupted
     assert all(e.value > 0 for e in events.Scalars("time/steps_per_s"))
 
 
-@pytest.mark.parametrize("vec_env, residual", [("dummy", None), ("native", {"base": "pi-dvf"}), ("dummy", {"base": "fl"})],
-                         ids=["dummy", "native-residual", "dummy-residual"])
-def test_resume_is_exact_for_gym_envs_and_residual_agents(tmp_path, vec_env, residual):
-    tiny = {**TINY, "vec_env": vec_env, "checkpoint_freq": 256}
+@pytest.mark.parametrize("vec_env, residual, time_feature",
+                         [("dummy", None, False), ("native", {"base": "pi-dvf"}, False), ("dummy", {"base": "fl"}, False),
+                          ("native", None, True)],
+                         ids=["dummy", "native-residual", "dummy-residual", "native-time-feature"])
+def test_resume_is_exact_for_gym_envs_and_residual_agents(tmp_path, vec_env, residual, time_feature):
+    tiny = {**TINY, "vec_env": vec_env, "checkpoint_freq": 256, "time_feature": time_feature}
     kwargs = {"seed": 1, "timesteps": 1024, "overrides": tiny, "residual": residual, "quiet": True}
     reference = train("ppo", "SliderCrank-v0", tmp_path / "reference", **kwargs)
     out = tmp_path / "run"
@@ -177,6 +179,6 @@ def test_resume_is_exact_for_gym_envs_and_residual_agents(tmp_path, vec_env, res
     train("ppo", "SliderCrank-v0", out, resume=True, **kwargs)
     assert json.loads((out / "meta.json").read_text())["resumed_from_step"] == 512
     np.testing.assert_array_equal(_evaluations(out)[1], _evaluations(reference)[1])
-    policy = (lambda run: load_agent(run).agent) if residual else load_agent
+    policy = (lambda run: load_agent(run).agent) if residual or time_feature else load_agent
     ours, theirs = (policy(run).model.policy.parameters() for run in (out, reference))
     assert all(np.array_equal(a.detach().numpy(), b.detach().numpy()) for a, b in zip(ours, theirs))
