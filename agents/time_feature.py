@@ -10,8 +10,8 @@ sb3-contrib's ``TimeFeatureWrapper``) the agent observes
 
     tau_k = 1 - k / HORIZON,
 
-k the steps taken in the episode (1 at the reset, 0 at the last observation), after the env's
-observation (and after the base action of a residual agent). Because the agent knows the time,
+k the steps taken in the episode (tau is 1 at the reset and 0 on the time limit's terminal
+observation), after the env's observation (and after the base action of a residual agent). Because the agent knows the time,
 the time limit is the end of its task, not an interruption: the episodes it ends are terminal
 for the learner (no bootstrap past the end), where without the feature SB3 bootstraps them.
 
