@@ -35,4 +35,4 @@ SliderCrankConstantSpeed-v0:
   gradient_steps: 8
   ent_coef: 'auto'
   use_sde: False
-  policy_kwargs: "dict(net_arch=[128, 128], activation_fn=nn.ReLU)"
+  policy_kwargs: "dict(net_arch=[256, 256], activation_fn=nn.ReLU)"
