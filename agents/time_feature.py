@@ -11,9 +11,10 @@ sb3-contrib's ``TimeFeatureWrapper``) the agent observes
     tau_k = 1 - k / HORIZON,
 
 k the steps taken in the episode (tau is 1 at the reset and 0 on the time limit's terminal
-observation), after the env's observation (and after the base action of a residual agent). Because the agent knows the time,
-the time limit is the end of its task, not an interruption: the episodes it ends are terminal
-for the learner (no bootstrap past the end), where without the feature SB3 bootstraps them.
+observation), after the env's observation (and after the base action of a residual agent).
+Because the agent knows the time, the time limit is the end of its task, not an interruption:
+the episodes it ends are terminal for the learner (no bootstrap past the end), where without
+the feature SB3 bootstraps them.
 
 * :func:`time_feature_vec_env`: the feature on an SB3 ``VecEnv`` (training and its evaluations).
 * :class:`TimeFeaturePolicy`: a trained agent that counts its episode's steps itself (from
