@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Controller, check_gain, holding_torque
+from .base import Controller, check_gain, holding_torque, midpoint_state
+from .feedback_linearization import torque_given_voltage
 
 
 class PIModalVelocityFeedback(Controller):
@@ -22,6 +23,12 @@ class PIModalVelocityFeedback(Controller):
       stiffness-controlled, so velocity feedback removes only part of the deflection
       (constant-speed task, 20 seeds: RMS 10.4 mm open loop, 7.4 mm with ideal actuators,
       8.7 mm with the real limits).
+    * ``computed_torque=True``: the same PI law sets the crank's acceleration instead of its
+      torque, ``theta_dd* = (kp e + ki integral(e dt)) / J``, and the torque that gives it on
+      the nominal model for the commanded voltage (:func:`torque_given_voltage`, at the
+      hold's midpoint) is applied: the slider's inertia, the rod's reaction and the bearing
+      loss are cancelled instead of fought by the integrator, so the loop's gains act on
+      the rigid crank they were placed for at every crank angle.
 
     On the constant-speed task only the piezo part runs.
     """
@@ -31,8 +38,11 @@ class PIModalVelocityFeedback(Controller):
     slots = ("integral",)
 
     def __init__(self, env, env_kwargs=None, *, nominal_params=None, speed_bandwidth: float = 20.0,
-                 speed_damping: float = 1.0, added_damping: float = 0.5):
+                 speed_damping: float = 1.0, added_damping: float = 0.5, computed_torque: bool = False):
         super().__init__(env, env_kwargs, nominal_params=nominal_params)
+        if not isinstance(computed_torque, (bool, np.bool_)):
+            raise ValueError(f"computed_torque must be true or false, got {computed_torque!r}")
+        self.computed_torque = bool(computed_torque)
         p = self.nominal_params
         wc = check_gain("speed_bandwidth", speed_bandwidth, positive=True)
         zc = check_gain("speed_damping", speed_damping)
@@ -54,10 +64,19 @@ class PIModalVelocityFeedback(Controller):
         e = x["omega_ref"] - x["theta_dot"]
         iz = self._ix["integral"]
         torque = self.kp * e + self.ki * st[:, iz]
+        if self.computed_torque:
+            torque = self._torque_for(torque / self.inertia, x, voltage)
         bound = self.torque_bound
         winding = (np.abs(torque) >= bound) & (np.sign(torque) == np.sign(e))
         st[:, iz] += np.where(winding, 0.0, e * self.env_info.dt)
         return torque, voltage
+
+    def _torque_for(self, theta_dd, x, voltage):
+        xi, xi_dot = self._xi(x)
+        torque_now = torque_given_voltage(self.model, xi, xi_dot, theta_dd, voltage)
+        a = self.model.accelerations(xi, xi_dot, torque_now, voltage)
+        xi_m, xd_m = midpoint_state(xi, xi_dot, a, self.env_info.dt)
+        return torque_given_voltage(self.model, xi_m, xd_m, theta_dd, voltage)
 
 
 class TunedPIModalVelocityFeedback(PIModalVelocityFeedback):
@@ -72,9 +91,9 @@ class TunedPIModalVelocityFeedback(PIModalVelocityFeedback):
     supports = (False,)
 
     def __init__(self, env, env_kwargs=None, *, nominal_params=None, speed_bandwidth: float = 80.0,
-                 speed_damping: float = 0.6, added_damping: float = 0.5):
+                 speed_damping: float = 0.6, added_damping: float = 0.5, computed_torque: bool = False):
         super().__init__(env, env_kwargs, nominal_params=nominal_params, speed_bandwidth=speed_bandwidth,
-                         speed_damping=speed_damping, added_damping=added_damping)
+                         speed_damping=speed_damping, added_damping=added_damping, computed_torque=computed_torque)
 
 
 class OpenLoop(Controller):

@@ -201,6 +201,21 @@ def test_pi_dvf_holds_the_speed_better_than_open_loop():
     assert err["pi-dvf-tuned"] < err["pi-dvf"] / 4 and err["pi-dvf"] < 0.1 < 0.2 < err["open-loop"]
 
 
+def test_computed_torque_cancels_the_load_the_pi_fights():
+    env = gym.make(V0, omega_ref=0.25)
+    err, torque = {}, {}
+    for ct in (False, True):
+        ctrl = baselines.make("pi-dvf-tuned", env, computed_torque=ct)
+        infos, actions, *_ = run_steps(ctrl, env, 300)
+        w_ref = env.unwrapped.omega_ref_rad_s
+        err[ct] = np.sqrt(np.mean((col(infos, "theta_dot")[100:] - w_ref) ** 2)) / w_ref
+        torque[ct] = actions[:, 0]
+    assert err[True] < err[False] / 100
+    assert np.max(np.abs(torque[True])) < 1.0 and not np.array_equal(torque[True], torque[False])
+    with pytest.raises(ValueError, match="computed_torque"):
+        baselines.make("pi-dvf", V0, computed_torque="yes")
+
+
 def test_the_tuned_pi_is_pi_dvf_with_its_gains_on_the_free_crank_only():
     tuned, plain = baselines.make("pi-dvf-tuned", V0), baselines.make("pi-dvf", V0, speed_bandwidth=80,
                                                                      speed_damping=0.6)
