@@ -8,7 +8,10 @@ The agent does not replace the controller; it learns what to add to it::
 that applies to the task, ``mpc`` once registered) for the same raw observation, with its
 own memory (state, ``episode_start``) carried across the episode. With a zero residual the
 env sees exactly the baseline's actions, so training starts from the baseline's
-performance and the agent only has to learn the correction.
+performance and the agent only has to learn the correction. A base whose torque is
+computed for its own voltage (``pi-dvf`` with ``computed_torque``) re-solves it for the
+applied voltage (``Controller.reconcile``), so that the agent's voltage does not upset the
+crank.
 
 * :class:`ResidualSpec`: the frozen, validated, JSON-able description (base controller,
   scale, whether the agent observes the base action, the base's options). It is stored as
@@ -175,12 +178,14 @@ class ResidualActionWrapper(gym.Wrapper):
     def step(self, action):
         applied = combine(self._base_action, np.asarray(action).reshape(self._low.shape), self._scale,
                           self._low, self._high)
+        applied = self.controller.reconcile(self._base_obs, self._base_action, applied)
         obs, reward, terminated, truncated, info = self.env.step(applied)
         if not (terminated or truncated):
             self._plan(obs, start=False)
         return self._observe(obs), reward, terminated, truncated, info
 
     def _plan(self, obs, start: bool) -> None:
+        self._base_obs = obs
         action, self._base_state = self.controller.predict(obs, state=self._base_state,
                                                            episode_start=np.array([start]), deterministic=True)
         self._base_action = np.asarray(action, dtype=np.float32).reshape(self._low.shape)
@@ -220,7 +225,8 @@ def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = N
         def step_async(self, actions):
             residual = np.asarray(actions).reshape(self._base_actions.shape)
             self._applied = self._base_actions
-            self.venv.step_async(combine(self._applied, residual, self._scale, self._low, self._high))
+            applied = combine(self._applied, residual, self._scale, self._low, self._high)
+            self.venv.step_async(self.controller.reconcile(self._base_obs, self._applied, applied))
 
         def step_wait(self):
             obs, rewards, dones, infos = self.venv.step_wait()
@@ -230,6 +236,7 @@ def residual_vec_env(venv, env_id: str, env_kwargs: Mapping[str, Any] | None = N
             return self._observe(obs, self._base_actions), rewards, dones, infos
 
         def _plan(self, obs, starts) -> None:
+            self._base_obs = obs
             action, self._base_state = self.controller.predict(obs, state=self._base_state, episode_start=starts,
                                                                deterministic=True)
             self._base_actions = np.asarray(action, dtype=np.float32).reshape(self._base_actions.shape)
@@ -269,4 +276,4 @@ class ResidualPolicy(AgentWrapper):
                                                    deterministic=deterministic)
         applied = combine(base_action, np.asarray(residual).reshape(base_action.shape), self._scale,
                           self._low, self._high)
-        return applied, (base_state, agent_state)
+        return self.controller.reconcile(obs, base_action, applied), (base_state, agent_state)

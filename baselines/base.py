@@ -217,6 +217,13 @@ class Controller:
             raise ValueError(f"name must be one of {self._slots}, got {name!r}")
         return np.asarray(state)[..., self._ix[name]]
 
+    def reconcile(self, observation, base_action, applied) -> np.ndarray:
+        """The action to apply when a residual agent has moved this controller's
+        ``base_action`` (for ``observation``) to ``applied``: ``applied`` itself, unless the
+        controller's torque is computed for its own voltage (``pi-dvf`` with
+        ``computed_torque``), which then re-solves it for the applied one."""
+        return applied
+
     # ----- hooks for subclasses ----------------------------------------------------
     def _reset(self, st: np.ndarray, x: dict, rows: np.ndarray) -> None:
         """Initialise the subclass slots of the rows starting an episode."""

@@ -71,6 +71,24 @@ class PIModalVelocityFeedback(Controller):
         st[:, iz] += np.where(winding, 0.0, e * self.env_info.dt)
         return torque, voltage
 
+    def reconcile(self, observation, base_action, applied):
+        """With ``computed_torque``, the torque moved by what the voltage's change does to the
+        crank on the nominal model, so that a residual's voltage does not upset the speed loop;
+        the residual's own torque change is kept."""
+        if not self.computed_torque or self.env_info.prescribed:
+            return applied
+        obs = self._check_obs(observation)
+        base = np.asarray(base_action, dtype=np.float64).reshape(obs.shape[0], -1)
+        out = np.asarray(applied, dtype=np.float64).reshape(base.shape).copy()
+        p = self.env_info.params
+        xi, xi_dot = self._xi(self._decode(obs))
+        zero = np.zeros(obs.shape[0])
+        shift = (torque_given_voltage(self.model, xi, xi_dot, zero, out[:, 1] * p.voltage_limit)
+                 - torque_given_voltage(self.model, xi, xi_dot, zero, base[:, 1] * p.voltage_limit))
+        out[:, 0] += shift / p.torque_limit
+        out = np.clip(out, self.env_info.action_low, self.env_info.action_high).astype(np.float32)
+        return out.reshape(np.shape(applied))
+
     def _torque_for(self, theta_dd, x, voltage):
         xi, xi_dot = self._xi(x)
         torque_now = torque_given_voltage(self.model, xi, xi_dot, theta_dd, voltage)

@@ -103,6 +103,25 @@ def test_the_pi_recipe_leaves_the_whole_voltage_to_the_agent():
     wrapper.close()
 
 
+def test_a_computed_torque_base_keeps_the_speed_under_the_agents_voltage():
+    """The torque is re-solved for the applied voltage: a voltage residual the base did not
+    plan for leaves the crank speed as the base alone holds it."""
+    options = {"speed_bandwidth": 80, "speed_damping": 0.6, "added_damping": 0.0, "computed_torque": True}
+    voltage = np.sin(np.arange(300) * 0.37).astype(np.float32)
+    err = {}
+    for reconciled in (True, False):
+        wrapper = ResidualActionWrapper(gym.make(V0, omega_ref=0.25), base="pi-dvf", scale=[0.2, 1.0],
+                                        base_options=options)
+        if not reconciled:
+            wrapper.controller.reconcile = lambda observation, base_action, applied: applied
+        wrapper.reset(seed=1000)
+        speed = [wrapper.step(np.array([0.0, v], dtype=np.float32))[4]["theta_dot"] for v in voltage]
+        w_ref = wrapper.unwrapped.omega_ref_rad_s
+        err[reconciled] = np.sqrt(np.mean((np.array(speed[100:]) - w_ref) ** 2)) / w_ref
+        wrapper.close()
+    assert err[True] < err[False] / 10
+
+
 def test_spec_validation():
     spec = ResidualSpec.from_dict({"base": "pi-dvf", "scale": 0.25})
     assert ResidualSpec.from_dict(spec.to_dict()) == spec

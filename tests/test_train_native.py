@@ -102,8 +102,9 @@ def test_env_options_reach_the_native_training_env(tmp_path, env_kwargs):
         assert len(set(EI)) == 3 and all(0.7 * native.params.EI <= e <= 1.3 * native.params.EI for e in EI)
 
 
-def test_batched_residual_equals_the_wrapper_on_each_env_across_episode_ends():
-    spec = {"base": "pi-dvf", "scale": 0.3}
+@pytest.mark.parametrize("base_options", [{}, {"computed_torque": True}])
+def test_batched_residual_equals_the_wrapper_on_each_env_across_episode_ends(base_options):
+    spec = {"base": "pi-dvf", "scale": 0.3, "base_options": base_options}
     venv = residual_vec_env(SliderCrankSB3VecEnv(V0, num_envs=1), V0, {}, **spec)
     venv.seed(7)
     obs = venv.reset()
