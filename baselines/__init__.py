@@ -9,6 +9,7 @@ name               controller                                                tas
 ``smc-bl``         sliding mode, boundary layer sat(s/phi)                   constant speed
 ``pi-dvf``         PI crank speed + direct modal velocity feedback           both
 ``pi-dvf-tuned``   the same, speed loop tuned for the nominal plant          free crank
+``pi-dvf-ct``      the tuned one, its speed loop through computed torque     free crank
 ``open-loop``      constant torque, zero voltage                             both
 ``mpc``            model-predictive control, OSQP (the ``mpc`` extra)        both
 ``optimum``        oracle: the episode's lowest RMS w(l/2) under the limits  constant speed
@@ -16,11 +17,11 @@ name               controller                                                tas
 ``reference``      oracle: long-horizon MPC on the episode's true plant      free crank
 =================  ========================================================  ==============
 
-``optimum``, ``    st-return`` (:mod:`baselines.optimum`) and ``reference``
+``optimum``, ``best-return`` (:mod:`baselines.optimum`) and ``reference``
 (:mod:`baselines.reference`) are oracles, the yardsticks of the gaps: they read the true
 state or plant of the episode through ``bind_episode(env)``, which the evaluation protocol
 calls after each reset, and are listed by :func:`applicable` only with ``oracles=True``.
-``mpc`` and ``r    erence`` need OSQP (the ``mpc`` extra) at construction.
+``mpc`` and ``reference`` need OSQP (the ``mpc`` extra) at construction.
 
 >>> import baselines
 >>> [n for n in baselines.applicable("SliderCrankConstantSpeed-v0") if n != "mpc"]
@@ -28,7 +29,7 @@ calls after each reset, and are listed by :func:`applicable` only with ``oracles
 >>> baselines.applicable("SliderCrankConstantSpeed-v0", oracles=True)[-2:]
 ['optimum', 'best-return']
 >>> [n for n in baselines.applicable("SliderCrank-v0", oracles=True) if n != "mpc"]
-['fl', 'pi-dvf', 'pi-dvf-tuned', 'open-loop', 'reference']
+['fl', 'pi-dvf', 'pi-dvf-tuned', 'pi-dvf-ct', 'open-loop', 'reference']
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization
 from .mpc import MPC
 from .optimum import BestReturn, Optimum
-from .practitioner import OpenLoop, PIModalVelocityFeedback, TunedPIModalVelocityFeedback
+from .practitioner import (ComputedTorquePIModalVelocityFeedback, OpenLoop, PIModalVelocityFeedback,
+                           TunedPIModalVelocityFeedback)
 from .reference import Reference
 from .sliding_mode import SlidingMode
 
@@ -50,6 +52,7 @@ REGISTERED: tuple[tuple[type, dict[str, Any]], ...] = (
     *((SlidingMode, {"variant": variant}) for variant in SlidingMode.variant_names),
     (PIModalVelocityFeedback, {}),
     (TunedPIModalVelocityFeedback, {}),
+    (ComputedTorquePIModalVelocityFeedback, {}),
     (OpenLoop, {}),
     (MPC, {}),
     (Optimum, {}),
@@ -103,4 +106,5 @@ def applicable(env_id: str, env_kwargs: Mapping[str, Any] | None = None, *, orac
 
 __all__ = ["BASELINES", "ORACLES", "REGISTERED", "registered_name", "make", "applicable", "Controller", "EnvInfo",
            "describe_env", "FeedbackLinearization", "SlidingMode", "PIModalVelocityFeedback",
-           "TunedPIModalVelocityFeedback", "OpenLoop", "Optimum", "BestReturn", "MPC", "Reference"]
+           "TunedPIModalVelocityFeedback", "ComputedTorquePIModalVelocityFeedback", "OpenLoop", "Optimum",
+           "BestReturn", "MPC", "Reference"]

@@ -114,6 +114,19 @@ class TunedPIModalVelocityFeedback(PIModalVelocityFeedback):
                          speed_damping=speed_damping, added_damping=added_damping, computed_torque=computed_torque)
 
 
+class ComputedTorquePIModalVelocityFeedback(TunedPIModalVelocityFeedback):
+    """``pi-dvf-tuned`` with ``computed_torque``: its PI law sets the crank's acceleration and
+    the nominal model's torque delivers it, cancelling the slider's inertia and the rod's
+    reaction, which the plain PI leaves to its integrator. Free crank only."""
+
+    name = "pi-dvf-ct"
+
+    def __init__(self, env, env_kwargs=None, *, nominal_params=None, speed_bandwidth: float = 80.0,
+                 speed_damping: float = 0.6, added_damping: float = 0.5, computed_torque: bool = True):
+        super().__init__(env, env_kwargs, nominal_params=nominal_params, speed_bandwidth=speed_bandwidth,
+                         speed_damping=speed_damping, added_damping=added_damping, computed_torque=computed_torque)
+
+
 class OpenLoop(Controller):
     """The floor: a constant motor torque and zero voltage.
 

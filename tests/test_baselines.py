@@ -205,7 +205,7 @@ def test_computed_torque_cancels_the_load_the_pi_fights():
     env = gym.make(V0, omega_ref=0.25)
     err, torque = {}, {}
     for ct in (False, True):
-        ctrl = baselines.make("pi-dvf-tuned", env, computed_torque=ct)
+        ctrl = baselines.make("pi-dvf-ct" if ct else "pi-dvf-tuned", env)
         infos, actions, *_ = run_steps(ctrl, env, 300)
         w_ref = env.unwrapped.omega_ref_rad_s
         err[ct] = np.sqrt(np.mean((col(infos, "theta_dot")[100:] - w_ref) ** 2)) / w_ref
@@ -221,6 +221,9 @@ def test_the_tuned_pi_is_pi_dvf_with_its_gains_on_the_free_crank_only():
                                                                      speed_damping=0.6)
     assert (tuned.kp, tuned.ki, tuned.velocity_gain) == (plain.kp, plain.ki, plain.velocity_gain)
     assert "pi-dvf-tuned" in baselines.applicable(V0) and "pi-dvf-tuned" not in baselines.applicable(CS)
+    ct = baselines.make("pi-dvf-ct", V0)
+    assert ct.computed_torque and (ct.kp, ct.ki, ct.velocity_gain) == (plain.kp, plain.ki, plain.velocity_gain)
+    assert "pi-dvf-ct" not in baselines.applicable(CS)
 
 
 # ----- the predict protocol --------------------------------------------------------------
