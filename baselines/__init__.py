@@ -41,8 +41,7 @@ from .base import Controller, EnvInfo, describe_env
 from .feedback_linearization import FeedbackLinearization
 from .mpc import MPC
 from .optimum import BestReturn, Optimum
-from .practitioner import (ComputedTorquePIModalVelocityFeedback, OpenLoop, PIModalVelocityFeedback,
-                           TunedPIModalVelocityFeedback)
+from .practitioner import ComputedTorquePIModalVelocityFeedback, OpenLoop, PIModalVelocityFeedback, TunedPIModalVelocityFeedback
 from .reference import Reference
 from .sliding_mode import SlidingMode
 
