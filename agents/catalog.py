@@ -46,11 +46,18 @@ def row(folder: Path) -> dict:
     }
 
 
+def _option_text(value) -> str:
+    """A base option as JSON writes it: true/false for flags, numbers in short form."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return f"{value:g}" if isinstance(value, (int, float)) else str(value)
+
+
 def _residual_base(spec: dict | None) -> str:
     """The baseline a residual agent corrects, with the options it was built with."""
     if not spec:
         return ""
-    options = ", ".join(f"{key} {value:g}" for key, value in sorted((spec.get("base_options") or {}).items()))
+    options = ", ".join(f"{key} {_option_text(value)}" for key, value in sorted((spec.get("base_options") or {}).items()))
     return f"{spec['base']} ({options})" if options else spec["base"]
 
 

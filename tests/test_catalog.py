@@ -35,9 +35,10 @@ def test_a_residual_agent_shows_the_baseline_it_corrects_and_its_options(tmp_pat
     run = tmp_path / "agent"
     shutil.copytree(TRAINED / "ppo_slidercrank" / "seed0", run)
     meta = json.loads((run / "meta.json").read_text())
-    spec = {"base": "pi-dvf", "scale": [0.2, 1.0], "base_options": {"speed_bandwidth": 80, "added_damping": 0.0}}
+    spec = {"base": "pi-dvf", "scale": [0.2, 1.0],
+            "base_options": {"speed_bandwidth": 80, "added_damping": 0.0, "computed_torque": True}}
     (run / "meta.json").write_text(json.dumps({**meta, "residual": spec}))
-    assert catalog.row(run)["residual"] == "pi-dvf (added_damping 0, speed_bandwidth 80)"
+    assert catalog.row(run)["residual"] == "pi-dvf (added_damping 0, computed_torque true, speed_bandwidth 80)"
     (run / "meta.json").write_text(json.dumps({**meta, "residual": {"base": "fl", "scale": 0.5}}))
     assert catalog.row(run)["residual"] == "fl"
 
