@@ -192,7 +192,8 @@ def _write(evaluations, out: Path, seeds: list[int], readme: Path | None = None)
         readme.write_text(R.replace_readme_block(readme.read_text(), headline_table))
     R.write_csv(evaluations, out / "comparison.csv")
     R.write_csv(evaluations, out / "episodes.csv", per_episode=True)
-    R.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds})
+    R.write_json(evaluations, out / "comparison.json", extra={"command": command, "seeds": seeds,
+                                                                "software": R.software_versions()})
     R.plot_metric_bars(evaluations, out / "comparison_bars.png")
     groups: dict[tuple[str, str], list] = {}
     for ev in evaluations:

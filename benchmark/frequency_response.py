@@ -69,6 +69,7 @@ from slidercrank_env.envs.config import (
 
 from .evaluate import json_arg
 from .policy_sets import PolicyEntry, add_sweep_args, batched, select, task_kwargs
+from .reporting import software_versions
 
 OPEN_LOOP_REFERENCE = "open-loop (rod)"
 OPTIMUM_REFERENCE = "periodic optimum"
@@ -389,7 +390,8 @@ def write_outputs(curves: list[Curve], env_id: str, env_kwargs: dict, ratios: np
         writer.writeheader()
         writer.writerows(rows)
     settle = protocol.settle_s(p.zeta, p.omega_1)
-    data = {"command": command, "env": task_id(env_id), "env_kwargs": env_kwargs, "omega_1_rad_s": p.omega_1,
+    data = {"command": command, "software": software_versions(), "env": task_id(env_id), "env_kwargs": env_kwargs,
+            "omega_1_rad_s": p.omega_1,
             "protocol": {**asdict(protocol), "settle_s": settle, "dt": cfg["dt"],
                          "definition": "RMS and peak |w(l/2)| over the last whole crank periods (at least "
                                        "min_window_s) after settle_s = settle_decays / (zeta omega_1); a failed "

@@ -152,6 +152,27 @@ def write_csv(evaluations: Sequence[Evaluation], path: str | Path, per_episode: 
     return path
 
 
+#: The distributions a result can depend on, recorded with it (:func:`software_versions`).
+SOFTWARE = ("numpy", "scipy", "numba", "gymnasium", "osqp", "stable-baselines3", "sb3-contrib", "torch")
+
+
+def software_versions() -> dict[str, str | None]:
+    """Python's version and those of :data:`SOFTWARE` (None where not installed), from the
+    package metadata: nothing is imported. The oracles' long-horizon solves move in the last
+    digits from one build of the solver or of BLAS to another, so a result file says which
+    made it."""
+    import platform
+    from importlib import metadata
+
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def write_json(evaluations: Sequence[Evaluation], path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
     path = Path(path)
     data = {**dict(extra or {}), "evaluations": [ev.to_dict() for ev in evaluations]}

@@ -58,6 +58,7 @@ from slidercrank_env.envs.config import CONSTANT_SPEED, task_id
 
 from .evaluate import json_arg
 from .policy_sets import PolicyEntry, add_sweep_args, select, task_kwargs
+from .reporting import software_versions
 
 PERTURBED = ("EI", "m_s", "zeta", "free_strain_per_volt", "c_theta")
 FACTORS = (0.7, 0.8, 0.9, 1.1, 1.2, 1.3)
@@ -223,7 +224,8 @@ def write_outputs(results: list[PolicyResult], env_id: str, omega_ref: float, se
         writer = csv.DictWriter(fh, fieldnames=list(COLUMNS))
         writer.writeheader()
         writer.writerows(rows)
-    data = {"command": command, "env": task_id(env_id), "omega_ref": omega_ref, "seeds": seeds,
+    data = {"command": command, "software": software_versions(), "env": task_id(env_id), "omega_ref": omega_ref,
+            "seeds": seeds,
             "regret_definition": REGRET_DEFINITION, "score_definition": SCORE_DEFINITION, "notices": notices,
             "plant_perturbation": "randomize {field: [f, f]}: plant = f x nominal; omega_ref in units of the "
                                   "nominal omega_1; controllers built on the nominal task",

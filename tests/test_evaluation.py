@@ -172,6 +172,8 @@ def test_cli_evaluate_and_compare(tmp_path, capsys):
     assert [r["policy"] for r in rows] == ["pi-dvf", "open-loop"]  # sorted by RMS w(l/2)
     assert "| pi-dvf |" in (out2 / "comparison.md").read_text()
     assert (out2 / "comparison_bars.png").is_file()
+    software = json.loads((out2 / "comparison.json").read_text())["software"]
+    assert set(software) == {"python", *R.SOFTWARE} and software["numpy"] == np.__version__
     assert (out2 / f"time_histories_{CS}_real.png").is_file()
     with pytest.raises(ValueError, match="policies"):
         compare.plan(["smc-sign"], [V0], ["real"], {})

@@ -6,6 +6,7 @@ import csv
 import json
 import shutil
 
+import numba
 import numpy as np
 import pytest
 
@@ -43,6 +44,7 @@ def test_cli_writes_csv_json_figure_and_marks_failures(tmp_path):
     assert float(by[("open-loop", 0.5)]["peak_w_mm"]) > 30.0
     data = json.loads((out / "frequency_response.json").read_text())
     assert data["omega_ratio"] == [0.25, 0.4, 0.5]
+    assert data["software"]["numba"] == numba.__version__
     assert {c["name"] for c in data["curves"]} == names
     assert not data["notices"]
     assert (out / "frequency_response.png").stat().st_size > 10_000

@@ -46,6 +46,7 @@ def test_cli_reduced_grid_writes_tables_score_and_heatmap(tmp_path):
     assert float(by[("pi-dvf", "delay 2")]["rms_ratio"]) != 1.0
     data = json.loads((out / "robustness.json").read_text())
     assert data["score_definition"] == R.SCORE_DEFINITION
+    assert data["software"]["numpy"] == np.__version__ and data["software"]["python"].startswith("3.")
     for p in data["policies"]:
         assert 0.0 <= p["score"] <= 1.0
         ok = [c["ok"] for c in p["conditions"] if c["group"] != "nominal"]
