@@ -71,7 +71,8 @@ def test_native_is_the_default_and_a_run_records_its_throughput(tmp_path):
     run = _train(tmp_path, "run", steps=1024)
     meta = json.loads((run / "meta.json").read_text())
     assert meta["vec_env"] == "native" and meta["num_timesteps"] == 1024
-    assert meta["steps_per_s"] == pytest.approx(1024 / meta["wall_time_s"], rel=0.1)
+    # wall_time_s is recorded to 0.1 s: the wall implied by steps/s lies within its rounding
+    assert abs(1024 / meta["steps_per_s"] - meta["wall_time_s"]) <= 0.05 + 1e-6
     model = load_agent(run).model
     assert len(model.ep_info_buffer) == 2  # VecMonitor: each of the 2 envs finished its 500-step episode
     assert all(ep["l"] == 500 for ep in model.ep_info_buffer)
