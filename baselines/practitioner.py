@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from slidercrank_env.envs.actions import scale_action, unscale_action
+
 from .base import Controller, check_gain, holding_torque, midpoint_state
 from .feedback_linearization import torque_given_voltage
 
@@ -80,12 +82,14 @@ class PIModalVelocityFeedback(Controller):
         obs = self._check_obs(observation)
         base = np.asarray(base_action, dtype=np.float64).reshape(obs.shape[0], -1)
         out = np.asarray(applied, dtype=np.float64).reshape(base.shape).copy()
-        p = self.env_info.params
+        info, p = self.env_info, self.env_info.params
+        _torque, base_voltage = scale_action(base, p.torque_limit, p.voltage_limit, info.ideal)
+        _torque, applied_voltage = scale_action(out, p.torque_limit, p.voltage_limit, info.ideal)
         xi, xi_dot = self._xi(self._decode(obs))
         zero = np.zeros(obs.shape[0])
-        shift = (torque_given_voltage(self.model, xi, xi_dot, zero, out[:, 1] * p.voltage_limit)
-                 - torque_given_voltage(self.model, xi, xi_dot, zero, base[:, 1] * p.voltage_limit))
-        out[:, 0] += shift / p.torque_limit
+        shift = (torque_given_voltage(self.model, xi, xi_dot, zero, applied_voltage)
+                 - torque_given_voltage(self.model, xi, xi_dot, zero, base_voltage))
+        out[:, 0] += unscale_action(shift, np.zeros_like(shift), p.torque_limit, p.voltage_limit)[:, 0]
         out = np.clip(out, self.env_info.action_low, self.env_info.action_high).astype(np.float32)
         return out.reshape(np.shape(applied))
 

@@ -158,9 +158,9 @@ SOFTWARE = ("numpy", "scipy", "numba", "gymnasium", "osqp", "stable-baselines3",
 
 def software_versions() -> dict[str, str | None]:
     """Python's version and those of :data:`SOFTWARE` (None where not installed), from the
-    package metadata: nothing is imported. The oracles' long-horizon solves move in the last
-    digits from one build of the solver or of BLAS to another, so a result file says which
-    made it."""
+    package metadata: nothing is imported. The oracles' long-horizon solves have differed
+    between installations of the same code, so a result file says which installation made
+    it."""
     import platform
     from importlib import metadata
 
